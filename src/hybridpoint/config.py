@@ -1,0 +1,402 @@
+"""Typed configuration: one dataclass per stage, presets for datasets and the paper's ablations.
+
+Every constant is the published reference's (see ``shared/REFERENCE.md``). A dataset or an ablation is a
+preset, never a copy of code::
+
+    cfg = get_config("3dmatch")                 # HybridPoint, official 3DMatch model
+    cfg = get_config("3dmatch-superpoint")      # Table 2, row 1 (GeoTransformer nodes)
+    cfg = get_config("kitti", coarse={"spectral": "both"})   # override any field
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from .errors import ConfigError
+
+NodeMode = Literal["hybrid", "superpoint", "salient", "nonsalient"]
+SpectralBranches = Literal["none", "salient", "nonsalient", "both"]
+
+
+@dataclass
+class PyramidConfig:
+    """Grid pyramid and radius neighbours (REFERENCE §1)."""
+
+    num_stages: int = 4
+    init_voxel_size: float = 0.025  # level-0 grid; level i uses init_voxel_size * 2**i
+    init_radius: float = 0.0625  # neighbour radius of level 0; doubles per level
+    neighbor_limits: list[int] | None = field(default_factory=lambda: [38, 36, 36, 38])
+
+    def voxel_size(self, level: int) -> float:
+        return self.init_voxel_size * 2**level
+
+    def radius(self, level: int) -> float:
+        return self.init_radius * 2**level
+
+
+@dataclass
+class SamplerConfig:
+    """Hybrid point sampler (paper §2.2, REFERENCE §2). ISS runs on level ``num_stages - 2``."""
+
+    node_mode: NodeMode = "hybrid"
+    iss_radius: float = 0.15
+    nms_radius: float = 0.15
+    gamma21: float = 0.6
+    gamma32: float = 0.6
+    max_num: int = 5000
+    sigma_nonsalient: float = 0.15
+
+
+@dataclass
+class BackboneConfig:
+    """KPConv-FPN (REFERENCE §3)."""
+
+    kernel_size: int = 15
+    init_sigma: float = 0.05  # KPConv influence radius of level 0, doubling per level
+    group_norm: int = 32
+    input_dim: int = 1
+    init_dim: int = 64
+    output_dim: int = 256
+
+
+@dataclass
+class TransformerConfig:
+    """Geometric transformer (REFERENCE §3)."""
+
+    input_dim: int = 1024
+    hidden_dim: int = 256
+    output_dim: int = 256
+    num_heads: int = 4
+    blocks: list[str] = field(default_factory=lambda: ["self", "cross"] * 3)
+    sigma_d: float = 0.2
+    sigma_a: float = 15.0
+    angle_k: int = 3
+    reduction_a: Literal["max", "mean"] = "max"
+
+
+@dataclass
+class CoarseMatchingConfig:
+    """Superpoint / dual-classes patch matching (REFERENCE §4)."""
+
+    num_targets: int = 128  # training: sampled GT node pairs
+    overlap_threshold: float = 0.1
+    num_correspondences: int = 512
+    dual_normalization: bool = True
+    dual_matching: bool = True  # False: one top-k over all nodes (GeoTransformer)
+    spectral: SpectralBranches = "nonsalient"  # branches filtered by spectral matching
+    sm_inlier_threshold: float = 0.1
+    sm_num_iterations: int = 10
+    sm_top_ratio: float = 0.1
+    sm_scale_aware: bool = False  # option: threshold = 0.5 * last-level voxel instead of 0.1 m
+
+
+@dataclass
+class FineMatchingConfig:
+    """Point matching and LGR (REFERENCE §5-6)."""
+
+    num_points_in_patch: int = 64
+    num_sinkhorn_iterations: int = 100
+    topk: int = 3
+    acceptance_radius: float = 0.1
+    mutual: bool = True
+    confidence_threshold: float = 0.05
+    use_dustbin: bool = False
+    use_global_score: bool = False
+    correspondence_threshold: int = 3
+    correspondence_limit: int | None = None
+    num_refinement_steps: int = 5
+    separate_cost_matrices: bool = False  # the paper's M^sap / M^nsap (not in the reference code)
+
+
+@dataclass
+class LossConfig:
+    """Overlap-aware circle loss and point-matching loss (REFERENCE §7)."""
+
+    ground_truth_matching_radius: float = 0.05
+    positive_margin: float = 0.1
+    negative_margin: float = 1.4
+    positive_optimal: float = 0.1
+    negative_optimal: float = 1.4
+    log_scale: float = 24.0
+    positive_overlap: float = 0.1
+    positive_radius: float = 0.05
+    weight_coarse_loss: float = 1.0
+    weight_fine_loss: float = 1.0
+
+
+@dataclass
+class TrainConfig:
+    """Optimiser, schedule and augmentation (REFERENCE §7)."""
+
+    learning_rate: float = 1e-4
+    weight_decay: float = 1e-6
+    lr_decay: float = 0.95
+    lr_decay_steps: int = 1  # epochs between decays
+    max_epoch: int = 40
+    batch_size: int = 1
+    accumulation_steps: int = 1
+    augmentation_rotation: float = 1.0  # full random Euler rotation of one cloud
+    augmentation_noise: float = 0.005  # uniform noise of +-noise/2
+    augmentation_min_scale: float = 1.0
+    augmentation_max_scale: float = 1.0
+    augmentation_shift: float = 0.0
+    point_limit: int | None = 30000
+    seed: int = 7351
+
+
+@dataclass
+class EvalConfig:
+    """Metric thresholds (REFERENCE §8)."""
+
+    acceptance_overlap: float = 0.0
+    acceptance_radius: float = 0.1  # IR threshold
+    inlier_ratio_threshold: float = 0.05  # FMR threshold
+    rmse_threshold: float = 0.2
+    rre_threshold: float = 15.0
+    rte_threshold: float = 0.3
+    num_correspondences: int | None = None  # "use N correspondences"; the paper uses 1000
+
+
+@dataclass
+class Config:
+    """The whole model and pipeline. ``variant`` decides only the unused ``in_project`` layer."""
+
+    name: str = "3dmatch"
+    variant: Literal["hybridpoint", "geotransformer"] = "hybridpoint"
+    pyramid: PyramidConfig = field(default_factory=PyramidConfig)
+    sampler: SamplerConfig = field(default_factory=SamplerConfig)
+    backbone: BackboneConfig = field(default_factory=BackboneConfig)
+    transformer: TransformerConfig = field(default_factory=TransformerConfig)
+    coarse: CoarseMatchingConfig = field(default_factory=CoarseMatchingConfig)
+    fine: FineMatchingConfig = field(default_factory=FineMatchingConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+
+    @property
+    def iss_level(self) -> int:
+        return self.pyramid.num_stages - 2
+
+    @property
+    def has_in_project(self) -> bool:
+        return self.variant == "hybridpoint"
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "Config":
+        return _merge(cls(), data)
+
+    def replace(self, **overrides: Any) -> "Config":
+        """A copy with nested overrides, e.g. ``cfg.replace(coarse={"spectral": "none"})``."""
+        return _merge(copy.deepcopy(self), overrides)
+
+
+def _merge(obj: Any, overrides: dict[str, Any]) -> Any:
+    if not isinstance(overrides, dict):
+        raise ConfigError(f"config overrides for {type(obj).__name__} must be a mapping")
+    names = {f.name: f for f in dataclasses.fields(obj)}
+    for key, value in overrides.items():
+        if key not in names:
+            raise ConfigError(f"unknown config field '{key}' in {type(obj).__name__}")
+        current = getattr(obj, key)
+        if dataclasses.is_dataclass(current):
+            _merge(current, value)
+        else:
+            setattr(obj, key, list(value) if isinstance(value, tuple) else value)
+    return obj
+
+
+# ----------------------------------------------------------------------------------------------- presets
+
+
+def _3dmatch() -> Config:
+    return Config(name="3dmatch")
+
+
+def _kitti() -> Config:
+    return Config(
+        name="kitti",
+        pyramid=PyramidConfig(num_stages=5, init_voxel_size=0.3, init_radius=1.275, neighbor_limits=None),
+        sampler=SamplerConfig(iss_radius=3.0, nms_radius=3.0, sigma_nonsalient=3.0),
+        backbone=BackboneConfig(init_sigma=0.6, init_dim=64, output_dim=256),
+        transformer=TransformerConfig(input_dim=2048, hidden_dim=128, output_dim=256, sigma_d=4.8),
+        fine=FineMatchingConfig(num_points_in_patch=128, topk=2, acceptance_radius=0.6),
+        loss=LossConfig(ground_truth_matching_radius=0.6, log_scale=40.0, positive_radius=0.6),
+        train=TrainConfig(
+            lr_decay_steps=4,
+            max_epoch=160,
+            augmentation_rotation=0.0,
+            augmentation_noise=0.01,
+            augmentation_min_scale=0.8,
+            augmentation_max_scale=1.2,
+            augmentation_shift=2.0,
+            point_limit=None,
+        ),
+        eval=EvalConfig(acceptance_radius=1.0, rmse_threshold=0.2, rre_threshold=5.0, rte_threshold=2.0),
+    )
+
+
+def _geotransformer(base: Config, name: str) -> Config:
+    return base.replace(
+        name=name,
+        variant="geotransformer",
+        sampler={"node_mode": "superpoint"},
+        coarse={"num_correspondences": 256, "dual_matching": False, "spectral": "none"},
+    )
+
+
+def _ablation(base: Config, name: str, **overrides: Any) -> Config:
+    return base.replace(name=name, **overrides)
+
+
+def _presets() -> dict[str, Config]:
+    presets: dict[str, Config] = {}
+    for dataset, make in (("3dmatch", _3dmatch), ("kitti", _kitti)):
+        base = make()
+        presets[dataset] = base
+        presets[f"geotransformer-{dataset}"] = _geotransformer(base, f"geotransformer-{dataset}")
+        # Table 2: node choice (Sup / NSap / Sap / hybrid) with and without dual matching.
+        for mode in ("superpoint", "nonsalient", "salient"):
+            presets[f"{dataset}-{mode}"] = _ablation(
+                base, f"{dataset}-{mode}", sampler={"node_mode": mode},
+                coarse={"dual_matching": False, "spectral": "none"},
+            )
+        presets[f"{dataset}-hybrid-nodm"] = _ablation(
+            base, f"{dataset}-hybrid-nodm", coarse={"dual_matching": False, "spectral": "none"}
+        )
+        # Table 3: which branch spectral matching filters.
+        for branches in ("none", "salient", "both"):
+            presets[f"{dataset}-sm-{branches}"] = _ablation(
+                base, f"{dataset}-sm-{branches}", coarse={"spectral": branches}
+            )
+    return presets
+
+
+PRESETS: dict[str, Config] = _presets()
+
+
+def preset_names() -> list[str]:
+    return list(PRESETS)
+
+
+def get_config(name: str | Path | Config = "3dmatch", **overrides: Any) -> Config:
+    """A fresh config from a preset name, a reference-style or our own ``config.json`` path, or a Config."""
+    if isinstance(name, Config):
+        cfg = copy.deepcopy(name)
+    elif isinstance(name, Path) or str(name).endswith(".json"):
+        cfg = load_config_file(Path(name))
+    else:
+        key = str(name).lower()
+        if key not in PRESETS:
+            raise ConfigError(f"unknown preset '{name}' (choose from: {', '.join(PRESETS)})")
+        cfg = copy.deepcopy(PRESETS[key])
+    return cfg.replace(**overrides) if overrides else cfg
+
+
+def load_config_file(path: Path) -> Config:
+    """Read our own config JSON (``Config.to_json``) or a reference-style ``config.json`` (parity cases)."""
+    try:
+        data = json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: config file not found") from None
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ConfigError(f"{path}: not a readable JSON config ({exc})") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: a config must be a JSON object")
+    if "geotransformer" in data and "backbone" in data:
+        return from_reference_config(data)
+    return Config.from_dict(data)
+
+
+def from_reference_config(ref: dict[str, Any]) -> Config:
+    """Translate the reference's ``config.json`` (as stored in ``shared/parity/*/``) into a Config."""
+    try:
+        bb, gt, cm, fm, md = (ref[k] for k in ("backbone", "geotransformer", "coarse_matching", "fine_matching", "model"))
+        is_hybrid = str(ref.get("variant", "HybridPoint")).lower() == "hybridpoint"
+        kitti = bb["num_stages"] == 5
+        base = _kitti() if kitti else _3dmatch()
+        cfg = base.replace(
+            name=str(ref.get("case", "reference")),
+            variant="hybridpoint" if is_hybrid else "geotransformer",
+            pyramid={
+                "num_stages": bb["num_stages"],
+                "init_voxel_size": bb["init_voxel_size"],
+                "init_radius": bb["init_radius"],
+                "neighbor_limits": ref.get("neighbor_limits"),
+            },
+            backbone={
+                "kernel_size": bb["kernel_size"],
+                "init_sigma": bb["init_sigma"],
+                "group_norm": bb["group_norm"],
+                "input_dim": bb["input_dim"],
+                "init_dim": bb["init_dim"],
+                "output_dim": bb["output_dim"],
+            },
+            transformer={
+                k: gt[k]
+                for k in ("input_dim", "hidden_dim", "output_dim", "num_heads", "blocks", "sigma_d", "sigma_a",
+                          "angle_k", "reduction_a")
+            },
+            coarse={
+                "num_targets": cm["num_targets"],
+                "overlap_threshold": cm["overlap_threshold"],
+                "num_correspondences": cm["num_correspondences"],
+                "dual_normalization": cm["dual_normalization"],
+                "dual_matching": is_hybrid,
+                "spectral": "nonsalient" if is_hybrid else "none",
+            },
+            fine={
+                **{k: fm[k] for k in ("topk", "acceptance_radius", "mutual", "confidence_threshold", "use_dustbin",
+                                      "use_global_score", "correspondence_threshold", "correspondence_limit",
+                                      "num_refinement_steps")},
+                "num_points_in_patch": md["num_points_in_patch"],
+                "num_sinkhorn_iterations": md["num_sinkhorn_iterations"],
+            },
+        )
+        if is_hybrid and "hybrid_sampler" in ref and ref["hybrid_sampler"]:
+            hs = ref["hybrid_sampler"]
+            cfg.sampler.iss_radius = hs["iss_radius"]
+            cfg.sampler.nms_radius = hs["nms_radius"]
+            cfg.sampler.gamma21 = hs["gamma21"]
+            cfg.sampler.gamma32 = hs["gamma32"]
+            cfg.sampler.max_num = hs["max_num"]
+            cfg.sampler.sigma_nonsalient = hs["sigma_nonsalient"]
+        if not is_hybrid:
+            cfg.sampler.node_mode = "superpoint"
+        if "spectral_matching" in ref:
+            sm = ref["spectral_matching"]
+            cfg.coarse.sm_inlier_threshold = sm["inlier_threshold"]
+            cfg.coarse.sm_num_iterations = sm["num_power_iterations"]
+            cfg.coarse.sm_top_ratio = sm["top_ratio"]
+        cl = ref.get("coarse_loss", {})
+        fl = ref.get("fine_loss", {})
+        lw = ref.get("loss", {})
+        cfg.loss = LossConfig(
+            ground_truth_matching_radius=md["ground_truth_matching_radius"],
+            positive_margin=cl.get("positive_margin", 0.1),
+            negative_margin=cl.get("negative_margin", 1.4),
+            positive_optimal=cl.get("positive_optimal", 0.1),
+            negative_optimal=cl.get("negative_optimal", 1.4),
+            log_scale=cl.get("log_scale", 24),
+            positive_overlap=cl.get("positive_overlap", 0.1),
+            positive_radius=fl.get("positive_radius", md["ground_truth_matching_radius"]),
+            weight_coarse_loss=lw.get("weight_coarse_loss", 1.0),
+            weight_fine_loss=lw.get("weight_fine_loss", 1.0),
+        )
+        ev = ref.get("eval", {})
+        for key, value in ev.items():
+            if hasattr(cfg.eval, key):
+                setattr(cfg.eval, key, value)
+    except (KeyError, TypeError) as exc:
+        raise ConfigError(f"reference config is missing or has a malformed field: {exc}") from None
+    return cfg
