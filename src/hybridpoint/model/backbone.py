@@ -1,0 +1,73 @@
+"""KPConv-FPN backbone for any number of stages (3DMatch: 4, KITTI: 5), as GeoTransformer's."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn as nn
+
+from ..config import BackboneConfig, PyramidConfig
+from .kpconv import ConvBlock, KPConv, LastUnaryBlock, ResidualBlock, UnaryBlock, nearest_upsample
+
+
+class KPConvFPN(nn.Module):
+    """Encoder stages ``encoder{s}_{1,2,3}`` and decoders ``decoder{s}`` named as in the reference.
+
+    Stage s (1-based) ends with ``init_dim * 2**s`` channels on pyramid level s-1; decoders go back up to
+    level 1, whose features (``output_dim`` wide) are the fine features.
+    """
+
+    def __init__(self, cfg: BackboneConfig, pyramid: PyramidConfig):
+        super().__init__()
+        self.num_stages = pyramid.num_stages
+        d, k, gn = cfg.init_dim, cfg.kernel_size, cfg.group_norm
+        r = pyramid.init_radius
+        s = cfg.init_sigma
+        self.encoder1_1 = ConvBlock(cfg.input_dim, d, k, r, s, gn)
+        self.encoder1_2 = ResidualBlock(d, 2 * d, k, r, s, gn)
+        for stage in range(2, self.num_stages + 1):
+            c_in, c_out = d * 2 ** (stage - 1), d * 2**stage
+            r_prev, s_prev = r * 2 ** (stage - 2), s * 2 ** (stage - 2)
+            r_cur, s_cur = r * 2 ** (stage - 1), s * 2 ** (stage - 1)
+            setattr(self, f"encoder{stage}_1", ResidualBlock(c_in, c_in, k, r_prev, s_prev, gn, strided=True))
+            setattr(self, f"encoder{stage}_2", ResidualBlock(c_in, c_out, k, r_cur, s_cur, gn))
+            setattr(self, f"encoder{stage}_3", ResidualBlock(c_out, c_out, k, r_cur, s_cur, gn))
+        for stage in range(self.num_stages - 1, 2, -1):
+            setattr(self, f"decoder{stage}", UnaryBlock(3 * d * 2**stage, d * 2**stage, gn))
+        self.decoder2 = LastUnaryBlock(3 * d * 4, cfg.output_dim)
+
+    def reset_kernel_points(self, seed: int | None = None) -> None:
+        """Draw fresh KPConv kernel dispositions (a new model; checkpoints carry their own)."""
+        rng = np.random.default_rng(seed)
+        for module in self.modules():
+            if isinstance(module, KPConv):
+                module.reset_parameters(rng)
+
+    def forward(self, feats: torch.Tensor, points: list[torch.Tensor], neighbors: list[torch.Tensor],
+                subsampling: list[torch.Tensor], upsampling: list[torch.Tensor]) -> list[torch.Tensor]:
+        """
+        Args:
+            feats: (N0, input_dim) input features (ones).
+            points / neighbors: per level (N_i, 3) / (N_i, H_i).
+            subsampling / upsampling: per level i < S-1, (N_{i+1}, H) / (N_i, H).
+        Returns:
+            features per level 1..S-1: ``[(N_1, output_dim), (N_2, ...), ..., (N_{S-1}, init_dim * 2**S)]``.
+        """
+        x = self.encoder1_1(feats, points[0], points[0], neighbors[0])
+        x = self.encoder1_2(x, points[0], points[0], neighbors[0])
+        encoded = [x]
+        for stage in range(2, self.num_stages + 1):
+            lv = stage - 1
+            x = getattr(self, f"encoder{stage}_1")(x, points[lv], points[lv - 1], subsampling[lv - 1])
+            x = getattr(self, f"encoder{stage}_2")(x, points[lv], points[lv], neighbors[lv])
+            x = getattr(self, f"encoder{stage}_3")(x, points[lv], points[lv], neighbors[lv])
+            encoded.append(x)
+        outputs = [x]
+        latent = x
+        for stage in range(self.num_stages - 1, 1, -1):
+            lv = stage - 1
+            latent = torch.cat([nearest_upsample(latent, upsampling[lv]), encoded[lv]], dim=1)
+            latent = getattr(self, f"decoder{stage}")(latent)
+            outputs.append(latent)
+        outputs.reverse()
+        return outputs

@@ -1,0 +1,222 @@
+"""KPConv and the blocks of the KPConv-FPN backbone (Thomas et al. 2019, as used by GeoTransformer).
+
+Module and parameter names follow the reference so that official checkpoints load strictly.
+All points are stacked clouds (ref and src of every pair concatenated); neighbour matrices hold global row
+indices padded with the number of support rows.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+import torch.nn as nn
+
+_PAD_COORD = 1e6  # padded neighbours sit far away and get zero influence
+
+
+def kernel_point_disposition(kernel_size: int = 15, num_candidates: int = 100, seed: int | None = None,
+                             max_steps: int = 10000) -> np.ndarray:
+    """KPConv's repulsive kernel-point optimisation (``fixed='center'``) on the unit sphere.
+
+    Points repel each other with a 1/d² force and are pulled to the centre with a linear force; the first point is
+    fixed at the centre. Of ``num_candidates`` random starts the one with the smallest final gradient is kept, then
+    the mean radius of the non-central points is scaled to 0.66, as in KPConv.
+
+    Returns:
+        (kernel_size, 3) float64 kernel points for radius 1.
+    """
+    rng = np.random.default_rng(seed)
+    n = num_candidates * kernel_size
+    pts = np.empty((0, 3))
+    while len(pts) < n:  # rejection sampling in the shell 0.9 < |p| < 1, as KPConv
+        cand = rng.random((2 * n, 3)) * 2.0 - 1.0
+        d2 = np.sum(cand**2, axis=1)
+        pts = np.vstack([pts, cand[(d2 < 1.0) & (d2 > 0.81)]])
+    kp = pts[:n].reshape(num_candidates, kernel_size, 3)
+    kp[:, 0, :] = 0.0
+    moving_factor, decay, clip, thresh = 1e-2, 0.9995, 0.05, 1e-5
+    old_norms = np.zeros((num_candidates, kernel_size))
+    norms = old_norms
+    for _ in range(max_steps):
+        diff = kp[:, :, None, :] - kp[:, None, :, :]
+        d2 = np.sum(diff**2, axis=-1, keepdims=True)
+        grads = np.sum(diff / (d2**1.5 + 1e-6), axis=2) + 10.0 * kp
+        norms = np.linalg.norm(grads, axis=-1)
+        if np.max(np.abs(old_norms[:, 1:] - norms[:, 1:])) < thresh:
+            break
+        old_norms = norms
+        step = np.minimum(moving_factor * norms, clip)
+        step[:, 0] = 0.0
+        kp = kp - step[..., None] * grads / (norms[..., None] + 1e-6)
+        moving_factor *= decay
+    best = int(np.argmin(np.max(norms[:, 1:], axis=1)))
+    kp = kp[best]
+    kp *= 0.66 / np.mean(np.linalg.norm(kp[1:], axis=1))
+    return kp
+
+
+def random_kernel_points(kernel_size: int, radius: float, rng: np.random.Generator) -> np.ndarray:
+    """A KPConv kernel disposition at ``radius``: random 3D rotation plus N(0, 0.01) jitter, as at KPConv init.
+
+    Returns:
+        (kernel_size, 3) float32.
+    """
+    base = _base_disposition(kernel_size)
+    theta, phi, alpha = rng.random() * 2 * np.pi, (rng.random() - 0.5) * np.pi, rng.random() * 2 * np.pi
+    axis = np.array([np.cos(theta) * np.cos(phi), np.sin(theta) * np.cos(phi), np.sin(phi)])
+    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    rot = np.eye(3) + np.sin(alpha) * k + (1 - np.cos(alpha)) * (k @ k)
+    points = (base + rng.normal(scale=0.01, size=base.shape)) * radius
+    return (points @ rot).astype(np.float32)
+
+
+_DISPOSITIONS: dict[int, np.ndarray] = {}
+
+
+def _base_disposition(kernel_size: int) -> np.ndarray:
+    if kernel_size not in _DISPOSITIONS:
+        _DISPOSITIONS[kernel_size] = kernel_point_disposition(kernel_size, num_candidates=20, seed=0, max_steps=3000)
+    return _DISPOSITIONS[kernel_size]
+
+
+class KPConv(nn.Module):
+    """Rigid kernel point convolution with linear influence ``max(0, 1 - d / sigma)``.
+
+    The output is divided by the number of neighbours whose input features sum to > 0 (at least 1): the
+    reference's normalisation, which also excludes padded neighbours.
+    """
+
+    def __init__(self, in_channels: int, out_channels: int, kernel_size: int, radius: float, sigma: float,
+                 bias: bool = True):
+        super().__init__()
+        self.in_channels, self.out_channels = in_channels, out_channels
+        self.kernel_size, self.radius, self.sigma = kernel_size, radius, sigma
+        self.weights = nn.Parameter(torch.zeros(kernel_size, in_channels, out_channels))
+        self.bias = nn.Parameter(torch.zeros(out_channels)) if bias else None
+        self.register_buffer("kernel_points", torch.zeros(kernel_size, 3))
+        self.reset_parameters()
+
+    def reset_parameters(self, rng: np.random.Generator | None = None) -> None:
+        nn.init.kaiming_uniform_(self.weights, a=math.sqrt(5))
+        if self.bias is not None:
+            fan_in = self.in_channels * self.kernel_size
+            bound = 1 / math.sqrt(fan_in)
+            nn.init.uniform_(self.bias, -bound, bound)
+        rng = rng if rng is not None else np.random.default_rng()
+        self.kernel_points.copy_(torch.from_numpy(random_kernel_points(self.kernel_size, self.radius, rng)))
+
+    def forward(self, s_feats: torch.Tensor, q_points: torch.Tensor, s_points: torch.Tensor,
+                neighbor_indices: torch.Tensor) -> torch.Tensor:
+        """
+        Args:
+            s_feats: (N, C_in) support features.
+            q_points: (M, 3) query points.
+            s_points: (N, 3) support points.
+            neighbor_indices: (M, H) int64 indices into supports, padded with N.
+        Returns:
+            (M, C_out) features.
+        """
+        pad = s_points.new_full((1, 3), _PAD_COORD)
+        neighbors = torch.cat([s_points, pad], 0)[neighbor_indices] - q_points.unsqueeze(1)  # (M, H, 3)
+        sq_dist = (neighbors.unsqueeze(2) - self.kernel_points).pow(2).sum(-1)  # (M, H, K)
+        influence = torch.clamp(1.0 - torch.sqrt(sq_dist) / self.sigma, min=0.0).transpose(1, 2)  # (M, K, H)
+        padded_feats = torch.cat([s_feats, s_feats.new_zeros((1, s_feats.shape[1]))], 0)
+        neighbor_feats = padded_feats[neighbor_indices]  # (M, H, C)
+        weighted = torch.bmm(influence, neighbor_feats)  # (M, K, C)
+        out = weighted.reshape(weighted.shape[0], -1) @ self.weights.reshape(-1, self.out_channels)  # (M, C_out)
+        neighbor_num = (neighbor_feats.sum(-1) > 0).sum(-1).clamp(min=1)
+        out = out / neighbor_num.unsqueeze(1)
+        if self.bias is not None:
+            out = out + self.bias
+        return out
+
+
+class GroupNorm(nn.Module):
+    """GroupNorm over the points of the stacked batch (ref and src together, as the reference)."""
+
+    def __init__(self, num_groups: int, num_channels: int):
+        super().__init__()
+        self.norm = nn.GroupNorm(num_groups, num_channels)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """(N, C) -> (N, C)."""
+        return self.norm(x.transpose(0, 1).unsqueeze(0)).squeeze(0).transpose(0, 1)
+
+
+class UnaryBlock(nn.Module):
+    """Linear -> GroupNorm -> (LeakyReLU 0.1)."""
+
+    def __init__(self, in_channels: int, out_channels: int, group_norm: int, has_relu: bool = True):
+        super().__init__()
+        self.mlp = nn.Linear(in_channels, out_channels)
+        self.norm = GroupNorm(group_norm, out_channels)
+        self.has_relu = has_relu
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = self.norm(self.mlp(x))
+        return nn.functional.leaky_relu(x, 0.1) if self.has_relu else x
+
+
+class LastUnaryBlock(nn.Module):
+    """A plain linear layer (the last decoder)."""
+
+    def __init__(self, in_channels: int, out_channels: int):
+        super().__init__()
+        self.mlp = nn.Linear(in_channels, out_channels)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.mlp(x)
+
+
+class ConvBlock(nn.Module):
+    """KPConv -> GroupNorm -> LeakyReLU (the first block)."""
+
+    def __init__(self, in_channels: int, out_channels: int, kernel_size: int, radius: float, sigma: float,
+                 group_norm: int):
+        super().__init__()
+        self.KPConv = KPConv(in_channels, out_channels, kernel_size, radius, sigma)
+        self.norm = GroupNorm(group_norm, out_channels)
+
+    def forward(self, s_feats, q_points, s_points, neighbor_indices):
+        x = self.norm(self.KPConv(s_feats, q_points, s_points, neighbor_indices))
+        return nn.functional.leaky_relu(x, 0.1)
+
+
+class ResidualBlock(nn.Module):
+    """Bottleneck residual KPConv block; strided blocks max-pool the shortcut over the neighbour row."""
+
+    def __init__(self, in_channels: int, out_channels: int, kernel_size: int, radius: float, sigma: float,
+                 group_norm: int, strided: bool = False):
+        super().__init__()
+        mid = out_channels // 4
+        self.strided = strided
+        self.unary1 = UnaryBlock(in_channels, mid, group_norm) if in_channels != mid else nn.Identity()
+        self.KPConv = KPConv(mid, mid, kernel_size, radius, sigma)
+        self.norm_conv = GroupNorm(group_norm, mid)
+        self.unary2 = UnaryBlock(mid, out_channels, group_norm, has_relu=False)
+        if in_channels != out_channels:
+            self.unary_shortcut = UnaryBlock(in_channels, out_channels, group_norm, has_relu=False)
+        else:
+            self.unary_shortcut = nn.Identity()
+
+    def forward(self, s_feats, q_points, s_points, neighbor_indices):
+        x = self.unary1(s_feats)
+        x = self.KPConv(x, q_points, s_points, neighbor_indices)
+        x = nn.functional.leaky_relu(self.norm_conv(x), 0.1)
+        x = self.unary2(x)
+        shortcut = maxpool(s_feats, neighbor_indices) if self.strided else s_feats
+        return nn.functional.leaky_relu(x + self.unary_shortcut(shortcut), 0.1)
+
+
+def maxpool(x: torch.Tensor, neighbor_indices: torch.Tensor) -> torch.Tensor:
+    """Max over each neighbour row; the zero padding row takes part (reference quirk). (N, C) -> (M, C)."""
+    padded = torch.cat([x, x.new_zeros((1, x.shape[1]))], 0)
+    return padded[neighbor_indices].max(1)[0]
+
+
+def nearest_upsample(x: torch.Tensor, upsample_indices: torch.Tensor) -> torch.Tensor:
+    """Features of the nearest coarse point (column 0); zero where none is within range. (N, C) -> (M, C)."""
+    padded = torch.cat([x, x.new_zeros((1, x.shape[1]))], 0)
+    return padded[upsample_indices[:, 0]]
