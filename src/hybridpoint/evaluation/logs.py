@@ -1,0 +1,200 @@
+"""The official 3DMatch / 3DLoMatch benchmark files and registration recall (REFERENCE §8).
+
+* ``gt.log`` / result ``.log``: blocks of a header line ``i j n`` and a 4x4 pose that maps fragment ``j`` into
+  fragment ``i`` (``n`` = number of fragments of the scene). In the metadata pkl files, ``i = frag_id0`` is the
+  reference cloud and ``j = frag_id1`` the source, so the pose is the usual src -> ref transform.
+* ``gt.info``: the same headers, each followed by the 6x6 information matrix of the pair in (t, q) order.
+
+Registration recall counts only pairs with ``j > i + 1`` (1,279 of 1,623 3DMatch pairs, 1,726 of 1,781
+3DLoMatch pairs); a pair succeeds when :func:`~hybridpoint.registration.metrics.registration_error_3dmatch`
+is below ``rmse_threshold ** 2``. Recall, RRE and RTE are averaged per scene, then over scenes.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+from typing import Literal, NamedTuple, Sequence
+
+import numpy as np
+
+from ..errors import FileFormatError
+from ..registration.metrics import registration_error_3dmatch, relative_rotation_error, relative_translation_error
+
+LogStyle = Literal["matlab", "predator"]
+
+
+class LogEntry(NamedTuple):
+    """One ``.log`` block: pose (4, 4) float64 mapping fragment ``j`` into fragment ``i`` of ``n``."""
+
+    i: int
+    j: int
+    n: int
+    transform: np.ndarray
+
+
+def _parse_line(path: Path, line: tuple[int, list[str]], count: int, cast: type, what: str) -> list:
+    number, fields = line
+    try:
+        if len(fields) != count:
+            raise ValueError
+        return [cast(f) for f in fields]
+    except ValueError:
+        raise FileFormatError(f"{path}:{number}: expected {what}, got {' '.join(fields)!r}") from None
+
+
+def _read_blocks(path: str | os.PathLike, rows: int) -> tuple[list[tuple[int, int, int]], np.ndarray]:
+    """Parse ``header + rows x rows`` blocks; returns the headers and a (P, rows, rows) float64 array."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileFormatError(f"{path}: not a file")
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise FileFormatError(f"{path}: cannot be read as text ({exc})") from None
+    lines = [(number, line.split()) for number, line in enumerate(text.splitlines(), 1) if line.strip()]
+    headers, values = [], []
+    for start in range(0, len(lines), rows + 1):
+        if start + rows >= len(lines):
+            raise FileFormatError(f"{path}:{lines[-1][0]}: truncated block (a header needs {rows} rows after it)")
+        headers.append(tuple(_parse_line(path, lines[start], 3, int, "a header 'i j n'")))
+        body = lines[start + 1 : start + 1 + rows]
+        values.append([_parse_line(path, line, rows, float, f"{rows} numbers") for line in body])
+    return headers, np.array(values, dtype=np.float64).reshape(-1, rows, rows)
+
+
+def read_log(path: str | os.PathLike) -> list[LogEntry]:
+    """Read a trajectory ``.log`` file (``gt.log`` or a result) into entries in file order."""
+    headers, transforms = _read_blocks(path, 4)
+    return [LogEntry(i, j, n, T) for (i, j, n), T in zip(headers, transforms)]
+
+
+def read_info(path: str | os.PathLike) -> dict[tuple[int, int], np.ndarray]:
+    """Read ``gt.info``: ``{(i, j): (6, 6) float64 information matrix}``."""
+    headers, infos = _read_blocks(path, 6)
+    return {(i, j): info for (i, j, _), info in zip(headers, infos)}
+
+
+def _format_log(entries: Sequence[LogEntry | tuple], style: LogStyle) -> str:
+    if style == "matlab":  # the official Matlab layout (3DMatch gt.log): "%d\t %d\t %d\t" / "%15.8e\t ..."
+        header, row = "{}\t {}\t {}\t\n", "\t ".join(["{:15.8e}"] * 4) + "\t\n"
+    elif style == "predator":  # the layout of the 3DLoMatch gt.log files: tabs, "%.12f"
+        header, row = "{}\t{}\t{}\n", "\t".join(["{:.12f}"] * 4) + "\n"
+    else:
+        raise ValueError(f"unknown log style {style!r} (expected 'matlab' or 'predator')")
+    parts = []
+    for i, j, n, transform in entries:
+        transform = np.asarray(transform, dtype=np.float64)
+        if transform.shape != (4, 4):
+            raise ValueError(f"log entry ({i}, {j}) has a transform of shape {transform.shape}, expected (4, 4)")
+        parts.append(header.format(int(i), int(j), int(n)))
+        parts.extend(row.format(*r) for r in transform)
+    return "".join(parts)
+
+
+def write_log(path: str | os.PathLike, entries: Sequence[LogEntry | tuple], style: LogStyle = "matlab") -> None:
+    """Write entries ``(i, j, n, T (4, 4))`` as a ``.log`` file, atomically (temp file + ``os.replace``).
+
+    ``style="matlab"`` reproduces the 3DMatch ``gt.log`` files byte for byte, ``"predator"`` the 3DLoMatch ones.
+    """
+    path = Path(path)
+    text = _format_log(entries, style)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        os.chmod(tmp, 0o644)  # mkstemp creates 0600 files
+        with os.fdopen(fd, "w", newline="\n") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _est_log_path(est_dir: Path, scene: str) -> Path | None:
+    for candidate in (est_dir / f"{scene}.log", est_dir / scene / "est.log"):
+        if candidate.is_file():
+            return candidate
+    return None
+
+
+def _mean_or_none(values: list[float]) -> float | None:
+    return float(np.mean(values)) if values else None
+
+
+def _evaluate_scene(gt_root: Path, est_log: Path | None, rmse_threshold: float) -> dict:
+    gt = [e for e in read_log(gt_root / "gt.log") if e.j > e.i + 1]
+    infos = read_info(gt_root / "gt.info")
+    missing_info = [(e.i, e.j) for e in gt if (e.i, e.j) not in infos]
+    if missing_info:
+        raise FileFormatError(f"{gt_root / 'gt.info'}: no information matrix for pair {missing_info[0]}")
+    est: dict[tuple[int, int], np.ndarray] = {}
+    if est_log is not None:
+        for e in read_log(est_log):
+            if (e.i, e.j) in est:
+                raise FileFormatError(f"{est_log}: pair ({e.i}, {e.j}) appears twice")
+            est[(e.i, e.j)] = e.transform
+    found = [e for e in gt if (e.i, e.j) in est]
+    missing = [[e.i, e.j] for e in gt if (e.i, e.j) not in est]
+    if found:
+        T_gt = np.stack([e.transform for e in found])
+        T_est = np.stack([est[(e.i, e.j)] for e in found])
+        info = np.stack([infos[(e.i, e.j)] for e in found])
+        errors = np.atleast_1d(registration_error_3dmatch(T_gt, T_est, info))
+        success = errors < rmse_threshold**2
+        rre = np.atleast_1d(relative_rotation_error(T_gt, T_est))[success]
+        rte = np.atleast_1d(relative_translation_error(T_gt, T_est))[success]
+    else:
+        success, rre, rte = np.zeros(0, bool), [], []
+    return {
+        "registration_recall": float(success.sum() / len(gt)) if gt else None,
+        "pairs": len(gt),
+        "successes": int(success.sum()),
+        "missing": len(missing),
+        "missing_pairs": missing,
+        "rre": _mean_or_none(list(rre)),
+        "rte": _mean_or_none(list(rte)),
+        "est_log": None if est_log is None else str(est_log),
+    }
+
+
+def evaluate_logs(gt_dir: str | os.PathLike, est_dir: str | os.PathLike, rmse_threshold: float = 0.2) -> dict:
+    """Official registration recall of result logs against a benchmark folder.
+
+    Args:
+        gt_dir: folder with ``<scene>/gt.log`` and ``<scene>/gt.info`` (e.g. ``.../benchmarks/3DMatch``).
+        est_dir: folder with one result log per scene, ``<scene>.log`` or ``<scene>/est.log``. A scene
+            without a log, or a counted pair absent from its log, counts as failed and is reported as missing.
+        rmse_threshold: success if the benchmark error is below ``rmse_threshold ** 2``.
+
+    Returns:
+        ``{"registration_recall", "rre", "rte"}`` (per-scene means averaged over scenes; RRE in degrees and
+        RTE in metres over successful pairs only, scenes without a success left out, None if there is none),
+        ``"pairs", "successes", "missing"`` (totals), ``"pair_recall"`` (successes / pairs, pooled) and
+        ``"per_scene": {scene: {registration_recall, pairs, successes, missing, missing_pairs, rre, rte,
+        est_log}}``.
+    """
+    gt_dir, est_dir = Path(gt_dir), Path(est_dir)
+    if not est_dir.is_dir():
+        raise FileFormatError(f"{est_dir}: result folder does not exist")
+    scenes = sorted(p.name for p in gt_dir.iterdir() if (p / "gt.log").is_file()) if gt_dir.is_dir() else []
+    if not scenes:
+        raise FileFormatError(f"{gt_dir}: no <scene>/gt.log found")
+    est_logs = {scene: _est_log_path(est_dir, scene) for scene in scenes}
+    if all(log is None for log in est_logs.values()):
+        raise FileFormatError(f"{est_dir}: no result log for any scene (expected <scene>.log or <scene>/est.log)")
+    per_scene = {scene: _evaluate_scene(gt_dir / scene, est_logs[scene], rmse_threshold) for scene in scenes}
+    scored = [s for s in per_scene.values() if s["pairs"]]
+    pairs = sum(s["pairs"] for s in scored)
+    successes = sum(s["successes"] for s in scored)
+    return {
+        "registration_recall": _mean_or_none([s["registration_recall"] for s in scored]),
+        "rre": _mean_or_none([s["rre"] for s in scored if s["rre"] is not None]),
+        "rte": _mean_or_none([s["rte"] for s in scored if s["rte"] is not None]),
+        "pairs": pairs,
+        "successes": successes,
+        "missing": sum(s["missing"] for s in scored),
+        "pair_recall": successes / pairs if pairs else None,
+        "per_scene": per_scene,
+    }
