@@ -14,6 +14,7 @@ import torch
 import torch.nn as nn
 
 _PAD_COORD = 1e6  # padded neighbours sit far away and get zero influence
+_CHUNK = 8192  # query rows per step: bounds the (rows, H, K) influence tensor
 
 
 def kernel_point_disposition(kernel_size: int = 15, num_candidates: int = 100, seed: int | None = None,
@@ -119,15 +120,29 @@ class KPConv(nn.Module):
             (M, C_out) features.
         """
         pad = s_points.new_full((1, 3), _PAD_COORD)
-        neighbors = torch.cat([s_points, pad], 0)[neighbor_indices] - q_points.unsqueeze(1)  # (M, H, 3)
-        sq_dist = (neighbors.unsqueeze(2) - self.kernel_points).pow(2).sum(-1)  # (M, H, K)
-        influence = torch.clamp(1.0 - torch.sqrt(sq_dist) / self.sigma, min=0.0).transpose(1, 2)  # (M, K, H)
+        padded_points = torch.cat([s_points, pad], 0)
         padded_feats = torch.cat([s_feats, s_feats.new_zeros((1, s_feats.shape[1]))], 0)
-        neighbor_feats = padded_feats[neighbor_indices]  # (M, H, C)
-        weighted = torch.bmm(influence, neighbor_feats)  # (M, K, C)
-        out = weighted.reshape(weighted.shape[0], -1) @ self.weights.reshape(-1, self.out_channels)  # (M, C_out)
-        neighbor_num = (neighbor_feats.sum(-1) > 0).sum(-1).clamp(min=1)
-        out = out / neighbor_num.unsqueeze(1)
+        # The reference divides by the neighbours whose features sum to > 0; summing before the gather gives the
+        # same bits for a fraction of the work.
+        feat_positive = padded_feats.sum(-1) > 0
+        weights = self.weights.reshape(-1, self.out_channels)
+        kernel = self.kernel_points
+        kernel_sq = kernel.pow(2).sum(-1)
+        outputs = []
+        for start in range(0, neighbor_indices.shape[0], _CHUNK):
+            idx = neighbor_indices[start:start + _CHUNK]
+            rel = padded_points[idx] - q_points[start:start + _CHUNK].unsqueeze(1)  # (m, H, 3)
+            # |x - k|² = |x|² - 2x·k + |k|²: a third of the memory traffic of the difference form. Its float32
+            # round-off (~5e-10 m²) only matters for a neighbour within ~1e-4 m of a kernel point other than the
+            # centre (the centre point and the query itself are exact), which changes one weight by < 5e-4.
+            sq_dist = torch.addmm(kernel_sq, rel.reshape(-1, 3), kernel.T, alpha=-2.0).reshape(*rel.shape[:2], -1)
+            sq_dist = (sq_dist + rel.pow(2).sum(-1, keepdim=True)).clamp_(min=0.0)
+            influence = torch.clamp_(1.0 - torch.sqrt_(sq_dist) / self.sigma, min=0.0)
+            weighted = torch.bmm(influence.transpose(1, 2), padded_feats[idx])  # (m, K, C)
+            out = weighted.reshape(weighted.shape[0], -1) @ weights  # (m, C_out)
+            neighbor_num = feat_positive[idx].sum(-1).clamp(min=1)
+            outputs.append(out / neighbor_num.unsqueeze(1))
+        out = torch.cat(outputs, 0) if len(outputs) != 1 else outputs[0]
         if self.bias is not None:
             out = out + self.bias
         return out

@@ -1,0 +1,23 @@
+# Quick start:  make demo   (environment in .venv + register the bundled sample pair)
+#               make test   (environment in .venv + the test suite)
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+
+$(BIN)/hybridpoint: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	# torch pinned here (a CPU wheel on this machine); the package itself accepts torch>=2.1.
+	$(BIN)/pip install -q torch==2.13.0
+	$(BIN)/pip install -q -e '.[dev]'
+	touch $@
+
+env: $(BIN)/hybridpoint
+
+demo: env
+	$(BIN)/hybridpoint register samples/room_src.ply samples/room_ref.ply -o outputs/T_ref_src.txt --picture outputs/aligned.png
+
+test: env
+	$(BIN)/python -m pytest -q
+
+.PHONY: env demo test

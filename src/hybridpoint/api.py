@@ -1,0 +1,267 @@
+"""The public API: ``load_model`` and ``register``.
+
+    import hybridpoint
+    model = hybridpoint.load_model()                       # shipped indoor model, CPU or GPU
+    result = hybridpoint.register("src.ply", "ref.ply", model)
+    result.transform                                       # (4, 4) float64, maps src into ref
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from .config import Config, get_config
+from .data.grid import grid_subsample
+from .data.io import as_points
+from .errors import CheckpointError, ConfigError, PointCloudError
+from .model.checkpoint import load_checkpoint
+from .model.hybridpoint import HybridPoint
+
+# Coordinates beyond this (in metres) lose float32 precision; such clouds are shifted before the model.
+_CENTER_BEYOND = 1e3
+
+
+@dataclass
+class RegistrationResult:
+    """What ``register`` returns. All arrays are NumPy, in the input clouds' own frames.
+
+    Attributes:
+        transform: (4, 4) float64, ``T_ref_src``: ``ref ≈ R @ src + t``.
+        ref_corr_points / src_corr_points: (C, 3) dense correspondences; ``corr_scores`` (C,) their probability.
+        ref_nodes / src_nodes: (N, 3) / (M, 3) nodes (salient first, see ``num_salient``).
+        node_corr: (P, 2) int64 matched (ref, src) node indices.
+        num_salient: (ref, src) number of salient nodes.
+        timings: seconds per stage.
+        inlier_mask: (C,) bool, correspondences within the model's acceptance radius under ``transform``.
+        fitness: share of correspondences within the acceptance radius under ``transform``.
+        inlier_rmse: RMSE of those inlier residuals (m).
+        success: False when the pipeline could not estimate a transform (see ``message``).
+    """
+
+    transform: np.ndarray
+    ref_corr_points: np.ndarray
+    src_corr_points: np.ndarray
+    corr_scores: np.ndarray
+    ref_nodes: np.ndarray
+    src_nodes: np.ndarray
+    node_corr: np.ndarray
+    num_salient: tuple[int, int]
+    timings: dict[str, float] = field(default_factory=dict)
+    inlier_mask: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    fitness: float = 0.0
+    inlier_rmse: float = 0.0
+    success: bool = True
+    message: str = ""
+
+    @property
+    def T_ref_src(self) -> np.ndarray:
+        return self.transform
+
+    @property
+    def T_src_ref(self) -> np.ndarray:
+        """The inverse transform: maps ref into src."""
+        return invert_transform(self.transform)
+
+    def apply(self, points: np.ndarray) -> np.ndarray:
+        """Map (N, 3) src-frame points into the ref frame."""
+        return apply_transform(points, self.transform)
+
+    def to_dict(self) -> dict[str, Any]:
+        """A JSON-friendly summary (no point arrays)."""
+        return {
+            "transform": self.transform.tolist(),
+            "convention": "maps src into ref (ref = R @ src + t)",
+            "num_correspondences": int(len(self.corr_scores)),
+            "num_node_correspondences": int(len(self.node_corr)),
+            "num_nodes": [int(len(self.ref_nodes)), int(len(self.src_nodes))],
+            "num_salient": list(self.num_salient),
+            "fitness": self.fitness,
+            "inlier_rmse": self.inlier_rmse,
+            "success": self.success,
+            "message": self.message,
+            "timings": self.timings,
+        }
+
+
+def apply_transform(points: np.ndarray, transform: np.ndarray) -> np.ndarray:
+    """(N, 3) points mapped by a (4, 4) transform."""
+    points = np.asarray(points, dtype=np.float64)
+    return points @ transform[:3, :3].T + transform[:3, 3]
+
+
+def invert_transform(transform: np.ndarray) -> np.ndarray:
+    """Inverse of a rigid (4, 4) transform."""
+    rot, trans = transform[:3, :3], transform[:3, 3]
+    out = np.eye(4)
+    out[:3, :3] = rot.T
+    out[:3, 3] = -rot.T @ trans
+    return out
+
+
+def default_device() -> torch.device:
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+
+
+def load_model(weights: str | Path | None = None, config: str | Path | Config | None = None,
+               device: str | torch.device | None = None) -> HybridPoint:
+    """A ready model in eval mode.
+
+    Args:
+        weights: an official HybridPoint/GeoTransformer ``.pth.tar`` or one of our ``.safetensors``; None → the
+            shipped default model for ``config`` (``indoor`` for 3DMatch-like presets, ``outdoor`` for KITTI-like).
+        config: preset name (``3dmatch``, ``kitti``, ``geotransformer-3dmatch``, ...), a ``config.json`` path, or
+            a Config. None → the checkpoint's own config (or guessed from an official checkpoint's keys).
+        device: ``cpu``, ``cuda``, ``cuda:1``...; default CUDA when available.
+    """
+    device = torch.device(device) if device is not None else default_device()
+    if weights is None:
+        from .weights import default_weights_path
+
+        weights = default_weights_path(config)
+    model = load_checkpoint(weights, config=config)
+    if model.cfg.pyramid.neighbor_limits is None:
+        raise CheckpointError(f"{weights}: the model has no neighbour limits; pass a config that sets "
+                              "pyramid.neighbor_limits (or calibrate them with `hybridpoint calibrate`)")
+    return model.to(device).eval()
+
+
+def prepare_cloud(points: Any, name: str, cfg: Config, voxelize: bool | str = "auto",
+                  scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Validate, scale, optionally shift and voxelise one cloud for the model.
+
+    Returns:
+        (N, 3) float32 points for the model and the (3,) float64 offset that was subtracted.
+    """
+    pts = as_points(points, name=name)
+    if scale != 1.0:
+        pts = pts * scale
+    offset = np.zeros(3)
+    if np.abs(pts).max() > _CENTER_BEYOND:
+        # Shift by a multiple of the coarsest voxel so the grid partition stays the same as without the shift.
+        coarse = cfg.pyramid.voxel_size(cfg.pyramid.num_stages - 1)
+        offset = np.round(pts.mean(axis=0) / coarse) * coarse
+        pts = pts - offset
+    pts32 = np.ascontiguousarray(pts, dtype=np.float32)
+    _check_scale(pts32, name, cfg)
+    if voxelize:
+        v = cfg.pyramid.init_voxel_size
+        down, _ = grid_subsample(pts32, np.array([len(pts32)]), v)
+        if voxelize != "auto" or len(down) < 0.8 * len(pts32):
+            pts32 = np.ascontiguousarray(down, dtype=np.float32)
+    return pts32, offset
+
+
+def _check_scale(points: np.ndarray, name: str, cfg: Config) -> None:
+    extent = float(np.max(points.max(0) - points.min(0)))
+    coarse = cfg.pyramid.voxel_size(cfg.pyramid.num_stages - 1)
+    if extent / coarse > 5000:
+        raise PointCloudError(
+            f"{name} spans {extent:.4g} units, {extent / coarse:.0f}× the model's coarsest voxel ({coarse} m): "
+            "are the units millimetres? pass scale=0.001 (CLI --scale 0.001), or use the outdoor model for large scenes")
+    if extent < 2 * coarse:
+        raise PointCloudError(
+            f"{name} spans only {extent:.4g} units, less than two of the model's coarsest voxels ({coarse} m): "
+            "is the scale right? pass a scale (CLI --scale) so that units are metres, or use the indoor model")
+
+
+def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: str | torch.device | None = None,
+             voxelize: bool | str = "auto", scale: float = 1.0, neighbor_limits: list[int] | None = None,
+             num_correspondences: int | None = None, estimator: str = "lgr", ransac_iterations: int = 1000,
+             seed: int | None = 0) -> RegistrationResult:
+    """Register ``src`` onto ``ref``: the rigid transform that maps src into ref.
+
+    Args:
+        src / ref: (N, 3) arrays, torch tensors, Open3D point clouds or file paths.
+        model: from ``load_model``; default the shipped model.
+        voxelize: ``"auto"`` grid-subsamples at the model's input voxel when the cloud is denser than it;
+            True always, False never (the reference feeds its input as is).
+        scale: multiply coordinates by this first (e.g. 0.001 for millimetres); the transform is returned in the
+            input's units.
+        neighbor_limits: override the model's per-level neighbour limits.
+        num_correspondences: keep only the N highest-scoring correspondences for the returned set and for
+            RANSAC (the paper evaluates with 1000).
+        estimator: ``"lgr"`` (default) or ``"ransac"`` over the same correspondences.
+    Returns:
+        a RegistrationResult; ``success`` is False (transform = identity) when no correspondence was found.
+    """
+    from .data.pyramid import build_pyramid
+
+    if model is None:
+        model = load_model(device=device)
+    if estimator not in ("lgr", "ransac"):
+        raise ConfigError(f"unknown estimator '{estimator}' (use 'lgr' or 'ransac')")
+    cfg = model.cfg
+    dev = next(model.parameters()).device
+    timings: dict[str, float] = {}
+    start = time.perf_counter()
+    ref_pts, ref_off = prepare_cloud(ref, "ref", cfg, voxelize, scale)
+    src_pts, src_off = prepare_cloud(src, "src", cfg, voxelize, scale)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        pyramid = build_pyramid([ref_pts, src_pts], cfg, neighbor_limits=neighbor_limits, grid_order="reference")
+    for w in caught:
+        warnings.warn(str(w.message), stacklevel=2)
+    batch = pyramid.to_torch(dev)
+    timings["preprocess"] = time.perf_counter() - start
+    with torch.inference_mode():
+        out = model(batch, timings=timings)[0]
+    for key in ("patches",):
+        timings["coarse_matching"] = timings.get("coarse_matching", 0.0) + timings.pop(key, 0.0)
+
+    np_ = lambda x: x.detach().cpu().numpy().astype(np.float64)  # noqa: E731
+    ref_corr, src_corr = np_(out["ref_corr_points"]), np_(out["src_corr_points"])
+    scores = out["corr_scores"].detach().cpu().numpy()
+    transform = np_(out["estimated_transform"])
+    message = out.get("failed", "")
+    if num_correspondences is not None and len(scores) > num_correspondences:
+        top = np.argsort(-scores, kind="stable")[:num_correspondences]
+        ref_corr, src_corr, scores = ref_corr[top], src_corr[top], scores[top]
+    if estimator == "ransac" and not message:
+        from .registration.ransac import ransac_registration
+
+        t0 = time.perf_counter()
+        transform, _ = ransac_registration(ref_corr, src_corr, cfg.fine.acceptance_radius, ransac_iterations,
+                                           seed=seed)
+        timings["ransac"] = time.perf_counter() - t0
+    if not np.all(np.isfinite(transform)):
+        transform, message = np.eye(4), message or "non-finite transform"
+
+    # Back to the input frames: undo the per-cloud offsets, then the scale.
+    transform = _unshift(transform, ref_off, src_off)
+    ref_corr, src_corr = ref_corr + ref_off, src_corr + src_off
+    ref_nodes, src_nodes = np_(out["ref_points_c"]) + ref_off, np_(out["src_points_c"]) + src_off
+    if scale != 1.0:
+        transform[:3, 3] /= scale
+        ref_corr, src_corr, ref_nodes, src_nodes = (x / scale for x in (ref_corr, src_corr, ref_nodes, src_nodes))
+    inliers, fitness, rmse = _fitness(ref_corr, src_corr, transform, cfg.fine.acceptance_radius / scale)
+    node_corr = np.stack([out["ref_node_corr_indices"].cpu().numpy(), out["src_node_corr_indices"].cpu().numpy()], 1)
+    timings["total"] = time.perf_counter() - start
+    return RegistrationResult(
+        transform=transform, ref_corr_points=ref_corr, src_corr_points=src_corr, corr_scores=scores,
+        ref_nodes=ref_nodes, src_nodes=src_nodes, node_corr=node_corr.astype(np.int64),
+        num_salient=(int(out["ref_length_iss"]), int(out["src_length_iss"])), timings=timings,
+        inlier_mask=inliers, fitness=fitness, inlier_rmse=rmse, success=not message, message=message)
+
+
+def _unshift(transform: np.ndarray, ref_off: np.ndarray, src_off: np.ndarray) -> np.ndarray:
+    """T maps (src - src_off) to (ref - ref_off); return the map from src to ref."""
+    out = transform.copy()
+    out[:3, 3] = transform[:3, 3] + ref_off - transform[:3, :3] @ src_off
+    return out
+
+
+def _fitness(ref_corr: np.ndarray, src_corr: np.ndarray, transform: np.ndarray, radius: float
+             ) -> tuple[np.ndarray, float, float]:
+    if len(ref_corr) == 0:
+        return np.zeros(0, dtype=bool), 0.0, 0.0
+    residuals = np.linalg.norm(ref_corr - apply_transform(src_corr, transform), axis=1)
+    inliers = residuals < radius
+    rmse = float(np.sqrt(np.mean(residuals[inliers] ** 2))) if inliers.any() else 0.0
+    return inliers, float(inliers.mean()), rmse

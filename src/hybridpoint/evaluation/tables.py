@@ -1,0 +1,104 @@
+"""Markdown tables in the layout of the paper from benchmark summaries (:func:`evaluate_benchmark`).
+
+* Table 1 (3DMatch / 3DLoMatch): rows RR, IR, FMR, RRE, RTE; one column per benchmark and estimator.
+* Table 4 (KITTI): RTE (cm), RRE (°), RR (%) per estimator.
+* Table 5 (runtime): mean seconds per pair of data, model, pose1 (LGR) and pose2 (RANSAC).
+
+Recalls and ratios are stored as fractions and printed in percent; a missing value prints as ``–``.
+"""
+
+from __future__ import annotations
+
+import json
+import warnings
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+ORDER = ("3DMatch", "3DLoMatch", "KITTI")
+DASH = "–"
+
+
+def _fmt(value: float | None, scale: float = 1.0, digits: int = 1) -> str:
+    return DASH if value is None else f"{scale * value:.{digits}f}"
+
+
+def _markdown(header: list[str], rows: list[list[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join([" --- "] * len(header)) + "|"]
+    lines += ["| " + " | ".join(row) + " |" for row in rows]
+    return "\n".join(lines) + "\n"
+
+
+def _samples(summary: dict) -> str:
+    n = summary.get("num_correspondences")
+    return "all corr." if n is None else f"{n} corr."
+
+
+def format_table1(summaries: Sequence[dict]) -> str:
+    """Table 1: RR / IR / FMR (%), RRE (°), RTE (m) of 3DMatch-type summaries, one column per estimator.
+
+    RR is the official ``gt.info`` recall; RMSE-RR (the reference Evaluator's RMSE < 0.2 m) follows as an extra row.
+    """
+    columns = [(s, name) for s in summaries for name in s["estimators"]]
+    header = [""] + [f"{s['benchmark']} {name} ({_samples(s)})" for s, name in columns]
+    rows: list[tuple[str, Callable[[dict, str], str]]] = [
+        ("pairs", lambda s, n: str(s["num_pairs"])),
+        ("RR (%)", lambda s, n: _fmt(s["metrics"][n]["registration_recall"], 100)),
+        ("IR (%)", lambda s, n: _fmt(s["metrics"]["inlier_ratio"], 100)),
+        ("FMR (%)", lambda s, n: _fmt(s["metrics"]["feature_matching_recall"], 100)),
+        ("RRE (°)", lambda s, n: _fmt(s["metrics"][n]["rre"], 1, 3)),
+        ("RTE (m)", lambda s, n: _fmt(s["metrics"][n]["rte"], 1, 3)),
+        ("RMSE-RR (%)", lambda s, n: _fmt(s["metrics"][n]["rmse_recall"], 100)),
+    ]
+    return _markdown(header, [[label] + [cell(s, n) for s, n in columns] for label, cell in rows])
+
+
+def format_table4(summaries: Sequence[dict]) -> str:
+    """Table 4 (KITTI): RTE (cm) and RRE (°) over the successful pairs, RR (%), per estimator."""
+    rows = [[f"{s['benchmark']} {name} ({_samples(s)}, {s['num_pairs']} pairs)",
+             _fmt(s["metrics"][name]["rte_cm"], 1, 1), _fmt(s["metrics"][name]["rre"], 1, 2),
+             _fmt(s["metrics"][name]["registration_recall"], 100)]
+            for s in summaries for name in s["estimators"]]
+    return _markdown(["", "RTE (cm)", "RRE (°)", "RR (%)"], rows)
+
+
+def format_table5(summaries: Sequence[dict]) -> str:
+    """Table 5: mean seconds per pair — data (read + preprocess), model, pose1 (LGR), pose2 (RANSAC), total."""
+    rows = [[s["benchmark"]] + [_fmt(s["runtime"].get(k), 1, 3) for k in ("data", "model", "lgr", "ransac", "total")]
+            for s in summaries]
+    return _markdown(["", "data (s)", "model (s)", "pose1 LGR (s)", "pose2 RANSAC (s)", "total (s)"], rows)
+
+
+def format_tables(summaries: Sequence[dict]) -> str:
+    """Every table that applies to ``summaries`` (in benchmark order), with titles."""
+    summaries = sorted(summaries, key=lambda s: ORDER.index(s["benchmark"]) if s["benchmark"] in ORDER else 99)
+    indoor = [s for s in summaries if s["benchmark"] != "KITTI"]
+    kitti = [s for s in summaries if s["benchmark"] == "KITTI"]
+    model = summaries[0].get("model", "") if summaries else ""
+    parts = []
+    if indoor:
+        parts.append(f"### Table 1: 3DMatch / 3DLoMatch ({model})\n\n" + format_table1(indoor))
+    if kitti:
+        parts.append(f"### Table 4: KITTI ({model})\n\n" + format_table4(kitti))
+    if summaries:
+        parts.append("### Table 5: runtime per pair\n\n" + format_table5(summaries))
+    return "\n".join(parts)
+
+
+def _read_summary(path: Path) -> dict[str, Any] | None:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        warnings.warn(f"{path}: skipped, not a readable summary ({exc})", stacklevel=3)
+        return None
+
+
+def write_combined_tables(output_dir: Path) -> Path:
+    """``output_dir/table.md`` from every ``output_dir/<benchmark>/summary.json`` present."""
+    from ..data.io import atomic_write
+
+    summaries = [s for b in ORDER if (Path(output_dir) / b / "summary.json").is_file()
+                 for s in [_read_summary(Path(output_dir) / b / "summary.json")] if s is not None]
+    path = Path(output_dir) / "table.md"
+    with atomic_write(path, "w") as f:
+        f.write(format_tables(summaries))
+    return path

@@ -1,0 +1,147 @@
+"""The CLI as a user runs it: a subprocess per command, including the error paths (one line, exit 2)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hybridpoint.data.io import write_points
+from tests.helpers import room_pair, tiny_checkpoint
+
+COMMANDS = ["register", "register-many", "evaluate", "evaluate-logs", "train", "visualize", "inspect", "info"]
+
+
+def run(*args, check_code=None):
+    proc = subprocess.run([sys.executable, "-m", "hybridpoint.cli", *map(str, args)], capture_output=True, text=True,
+                          timeout=300)
+    if check_code is not None:
+        assert proc.returncode == check_code, (proc.returncode, proc.stdout, proc.stderr)
+    return proc
+
+
+def assert_one_line_error(proc, *needles):
+    assert proc.returncode == 2, (proc.returncode, proc.stdout, proc.stderr)
+    assert "Traceback" not in proc.stderr, proc.stderr
+    lines = [ln for ln in proc.stderr.strip().splitlines() if ln.startswith("hybridpoint: error")]
+    assert len(lines) == 1, proc.stderr
+    for needle in needles:
+        assert needle in lines[0], lines[0]
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    d = tmp_path_factory.mktemp("cli")
+    src, ref, T = room_pair(0)
+    write_points(d / "src.ply", src)
+    write_points(d / "ref.ply", ref)
+    np.savetxt(d / "T.txt", T)
+    tiny_checkpoint(d / "tiny.safetensors")
+    (d / "empty.ply").write_bytes(b"")
+    write_points(d / "two.xyz", np.array([[0.0, 0, 0], [1.0, 1, 1]]))
+    nan = ref.copy()
+    nan[5] = np.nan
+    write_points(d / "nan.xyz", nan)
+    (d / "garbage.ply").write_bytes(b"ply\nformat nonsense\n")
+    (d / "wrong.pth.tar").write_bytes(b"not a checkpoint")
+    return d
+
+
+@pytest.mark.parametrize("command", COMMANDS)
+def test_help_of_every_command(command):
+    proc = run(command, "--help", check_code=0)
+    assert "Usage" in proc.stdout
+    assert command in proc.stdout
+
+
+def test_info_json():
+    data = json.loads(run("info", "--json", check_code=0).stdout)
+    assert "3dmatch" in data["presets"] and "kitti" in data["presets"]
+    assert set(data["models"]) == {"indoor", "outdoor"}
+
+
+def test_register_writes_transform_and_json(files, tmp_path):
+    out = tmp_path / "T.json"
+    proc = run("register", files / "src.ply", files / "ref.ply", "--weights", files / "tiny.safetensors", "-o", out,
+               "--json")
+    assert proc.returncode in (0, 1), proc.stderr  # random weights may fail their own checks, never crash
+    result = json.loads(proc.stdout)
+    T = np.array(result["transform"])
+    assert T.shape == (4, 4) and np.all(np.isfinite(T))
+    assert json.loads(out.read_text())["transform"] == result["transform"]
+
+
+@pytest.mark.parametrize("case,needle", [
+    ("missing.ply", "no such file"),
+    ("empty.ply", "empty.ply"),
+    ("two.xyz", "points"),
+    ("nan.xyz", "NaN"),
+    ("garbage.ply", "garbage.ply"),
+    ("dir", "directory"),
+])
+def test_register_bad_inputs(files, case, needle):
+    path = files if case == "dir" else files / case
+    proc = run("register", path, files / "ref.ply", "--weights", files / "tiny.safetensors")
+    assert_one_line_error(proc, needle)
+
+
+def test_register_wrong_weights(files):
+    assert_one_line_error(run("register", files / "src.ply", files / "ref.ply", "--weights", files / "wrong.pth.tar"),
+                          "wrong.pth.tar")
+
+
+def test_register_weights_for_another_architecture(files):
+    proc = run("register", files / "src.ply", files / "ref.ply", "--weights", files / "tiny.safetensors",
+               "--config", "3dmatch")
+    assert_one_line_error(proc, "does not match the model")
+
+
+def test_unknown_preset(files):
+    proc = run("register", files / "src.ply", files / "ref.ply", "--weights", files / "tiny.safetensors",
+               "--config", "nosuchpreset")
+    assert_one_line_error(proc, "unknown preset")
+
+
+def test_millimetre_input_gets_scale_advice(files, tmp_path):
+    src, ref, _ = room_pair(0)
+    write_points(tmp_path / "mm.ply", ref * 1000)
+    proc = run("register", tmp_path / "mm.ply", files / "ref.ply", "--weights", files / "tiny.safetensors")
+    assert_one_line_error(proc, "--scale")
+
+
+def test_inspect_writes_ply_and_picture(files, tmp_path):
+    proc = run("inspect", files / "ref.ply", "-o", tmp_path / "nodes.ply", "--picture", tmp_path / "nodes.png",
+               "--json", check_code=0)
+    info = json.loads(proc.stdout)
+    assert info["nodes"] == info["salient"] + info["nonsalient"] > 0
+    assert (tmp_path / "nodes.png").stat().st_size > 1000
+    from hybridpoint.data.io import read_points
+
+    assert len(read_points(tmp_path / "nodes.ply")) == info["nodes"]
+
+
+def test_register_many_resumes(files, tmp_path):
+    csv = tmp_path / "pairs.csv"
+    csv.write_text(f"ref,src\n{files / 'ref.ply'},{files / 'src.ply'}\n{files / 'ref.ply'},{files / 'missing.ply'}\n")
+    out = tmp_path / "res.jsonl"
+    proc = run("register-many", csv, "-o", out, "--weights", files / "tiny.safetensors", check_code=0)
+    lines = out.read_text().splitlines()
+    assert len(lines) == 2 and "error" in json.loads(lines[1])
+    assert "1 errors" in proc.stderr
+    proc = run("register-many", csv, "-o", out, "--weights", files / "tiny.safetensors", check_code=0)
+    assert len(out.read_text().splitlines()) == 2  # nothing redone
+    assert "2 already done" in proc.stderr
+
+
+def test_visualize_with_transform(files, tmp_path):
+    png = tmp_path / "a.png"
+    run("visualize", files / "src.ply", files / "ref.ply", "-t", files / "T.txt", "-o", png, check_code=0)
+    assert png.stat().st_size > 1000
+
+
+def test_visualize_needs_an_output(files):
+    assert_one_line_error(run("visualize", files / "src.ply", files / "ref.ply", "-t", files / "T.txt"), "nothing to do")
