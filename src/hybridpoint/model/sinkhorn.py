@@ -3,7 +3,7 @@
 
 Training uses the reference's log-domain iteration (autograd through 100 rounds of log-sum-exp). Inference
 runs the algebraically identical iteration in the exponential domain (one ``exp``, then scaling vectors and
-batched mat-vec products, in float64), which gives the same iterates up to round-off and is several times
+batched vector-matrix products), which gives the same iterates up to round-off and is several times
 faster.
 """
 
@@ -66,18 +66,31 @@ class LearnableLogOptimalTransport(nn.Module):
         return scores + u.unsqueeze(2) + v.unsqueeze(1)
 
     def _exp_domain(self, scores, log_mu, log_nu, pad_mask):
-        s64 = scores.double()
-        shift = s64.masked_fill(pad_mask, -torch.inf).amax(dim=(1, 2), keepdim=True)
+        valid = scores.masked_fill(pad_mask, -torch.inf)
+        shift = valid.amax(dim=(1, 2), keepdim=True)
         shift = torch.where(torch.isfinite(shift), shift, torch.zeros_like(shift))
-        kernel = torch.exp(s64 - shift).masked_fill(pad_mask, 0.0)  # (B, N+1, M+1)
-        mu, nu = torch.exp(log_mu.double()), torch.exp(log_nu.double())
+        low = scores.masked_fill(pad_mask, torch.inf).amin(dim=(1, 2), keepdim=True)
+        # float32 keeps every valid exp(score - max) a normal number while the spread stays below 60;
+        # beyond that (rare, trained features with extreme scores) the iteration runs in float64.
+        spread = float((shift - torch.where(torch.isfinite(low), low, shift)).max())
+        dtype = torch.float32 if spread < 60.0 else torch.float64
+        kernel = torch.exp((scores - shift).to(dtype)).masked_fill(pad_mask, 0.0)  # (B, N+1, M+1)
         kernel_t = kernel.transpose(1, 2).contiguous()
+        mu, nu = torch.exp(log_mu.to(dtype)), torch.exp(log_nu.to(dtype))
+        tiny = torch.finfo(dtype).tiny
         a = torch.ones_like(mu)
-        bvec = torch.ones_like(nu)
-        for _ in range(self.num_iterations):
-            a = mu / torch.bmm(kernel, bvec.unsqueeze(2)).squeeze(2).clamp(min=1e-300)
-            bvec = nu / torch.bmm(kernel_t, a.unsqueeze(2)).squeeze(2).clamp(min=1e-300)
-        with torch.no_grad():
-            out = (s64 - shift) + torch.log(a).unsqueeze(2) + torch.log(bvec).unsqueeze(1)
+        b = torch.ones_like(nu)
+        # Row-vector products (1, K) x (K, K) are several times faster than matrix-vector bmm on CPU. Products
+        # of a tiny scaling and a tiny kernel entry underflow to subnormals, which are ~20x slower on x86 and
+        # contribute nothing (< 1e-308): flush them to zero while iterating.
+        flushed = scores.device.type == "cpu" and torch.set_flush_denormal(True)
+        try:
+            for _ in range(self.num_iterations):
+                a = mu / torch.bmm(b.unsqueeze(1), kernel_t).squeeze(1).clamp(min=tiny)
+                b = nu / torch.bmm(a.unsqueeze(1), kernel).squeeze(1).clamp(min=tiny)
+        finally:
+            if flushed:
+                torch.set_flush_denormal(False)
+        out = (scores - shift).double() + torch.log(a.double()).unsqueeze(2) + torch.log(b.double()).unsqueeze(1)
         out = out.masked_fill(pad_mask | ~torch.isfinite(out), -_INF)
         return out.to(scores.dtype)

@@ -554,7 +554,9 @@ def estimate_overlap(scene: Scene, world_a: np.ndarray, poses_a: np.ndarray, wor
     if len(world_a) == 0 or len(world_b) == 0:
         return 0.0
     keys_a, keys_b = _key_frames(poses_a), _key_frames(poses_b)
-    return float(min(visible_from(scene, world_a, keys_b, cfg).mean(), visible_from(scene, world_b, keys_a, cfg).mean()))
+    a_seen = visible_from(scene, world_a, keys_b, cfg).mean()
+    b_seen = visible_from(scene, world_b, keys_a, cfg).mean()
+    return float(min(a_seen, b_seen))
 
 
 def _key_frames(poses: np.ndarray, n: int = 4) -> np.ndarray:
@@ -580,7 +582,7 @@ def make_indoor_pair(seed: int | tuple[int, ...], overlap_range: tuple[float, fl
     for attempt in range(cfg.max_attempts):
         scene, layout = make_apartment(rng, cfg)
         try:
-            poses_a = sample_trajectory(rng, scene, layout, cfg)
+            poses_a = _screened_trajectory(rng, scene, layout, cfg)
         except ConfigError:
             continue
         frag_a, k = fuse_fragment(*render_frames(scene, poses_a, cfg, rng), cfg)
@@ -590,22 +592,10 @@ def make_indoor_pair(seed: int | tuple[int, ...], overlap_range: tuple[float, fl
         poses_a = poses_a[:k]
         world_a = apply_transform(frag_a, poses_a[0])
         coarse_a = world_a[grid_first(world_a, 0.1)]
-        target = rng.uniform(lo, hi)
+        margin = min(0.05, 0.25 * (hi - lo))  # aim inside the range: estimates err by ~0.05
+        target = float(np.clip(rng.uniform(lo, hi), lo + margin, hi - margin))
         for _batch in range(3):
-            cands = []
-            for _ in range(cfg.num_candidates):
-                try:
-                    poses_b = sample_trajectory(rng, scene, layout, cfg, near=poses_a[0, :3, 3], spread=2.0,
-                                                heading=_heading(poses_a[0]), heading_width=rng.choice([1.0, 2.0, 4.0]))
-                except ConfigError:
-                    continue
-                est = _estimate_candidate(scene, coarse_a, poses_a, poses_b, cfg, rng)
-                est += _ESTIMATE_BIAS
-                cands.append((abs(est - target) - (lo <= est <= hi), est, poses_b))
-            cands.sort(key=lambda c: c[0])
-            for _, est, poses_b in cands[:2]:
-                if not lo - 0.1 <= est <= hi + 0.1:
-                    continue
+            for est, poses_b in _ranked_candidates(rng, scene, layout, poses_a, coarse_a, target, (lo, hi), cfg)[:2]:
                 renders += 1
                 frag_b, k = fuse_fragment(*render_frames(scene, poses_b, cfg, rng), cfg)
                 if not _count_ok(len(frag_b), cfg):
@@ -622,13 +612,53 @@ def make_indoor_pair(seed: int | tuple[int, ...], overlap_range: tuple[float, fl
     raise ConfigError(f"no indoor pair with overlap in {overlap_range} after {cfg.max_attempts} scenes")
 
 
-def _estimate_candidate(scene, coarse_a, poses_a, poses_b, cfg, rng) -> float:
-    """Overlap estimate of fragment A (its 10 cm subsample ``coarse_a``, world frame) with trajectory B,
-    from a clean low-resolution preview of B's key frames."""
-    prev, _ = render_frames(scene, _key_frames(poses_b), cfg, rng, subsample=cfg.subsample * 4, clean=True)
-    prev = apply_transform(prev, poses_b[0])
-    coarse_b = prev[grid_first(prev, 0.1)] if len(prev) else prev
-    return estimate_overlap(scene, coarse_a, poses_a, coarse_b, poses_b, cfg)
+# Fragment points per 20 cm cell of a clean preview, relative to (0.2 / voxel)^2: fitted on generated
+# default-setting candidates (correlation 0.96, median error 12 %). Used only to skip hopeless renders.
+_COUNT_FACTOR = 1.33
+
+
+def _preview(scene: Scene, poses: np.ndarray, cfg: IndoorConfig, rng) -> tuple[np.ndarray, float]:
+    """Clean low-resolution render of the key frames: its 10 cm subsample (M, 3) in the world frame and
+    the predicted point count of the full fragment."""
+    prev, _ = render_frames(scene, _key_frames(poses), cfg, rng, subsample=cfg.subsample * 4, clean=True)
+    if not len(prev):
+        return prev, 0.0
+    world = apply_transform(prev, poses[0])
+    predicted = _COUNT_FACTOR * len(grid_first(prev, 0.2)) * (0.2 / cfg.voxel_size) ** 2
+    return world[grid_first(world, 0.1)], predicted
+
+
+def _screened_trajectory(rng, scene: Scene, layout: Layout, cfg: IndoorConfig, tries: int = 8) -> np.ndarray:
+    """A first-fragment trajectory whose predicted point count reaches ``point_range[0]`` (else the last)."""
+    for _ in range(tries):
+        poses = sample_trajectory(rng, scene, layout, cfg)
+        if cfg.point_range is None or _preview(scene, poses, cfg, rng)[1] >= cfg.point_range[0]:
+            break
+    return poses
+
+
+def _ranked_candidates(rng, scene, layout, poses_a, coarse_a, target, overlap_range, cfg) -> list:
+    """Second-fragment trajectories near A's, best first: [(estimated overlap, poses (F, 4, 4))].
+
+    Ranked by the distance of the estimate to ``target``, preferring estimates inside ``overlap_range``
+    and predicted point counts inside ``point_range``; estimates more than 0.1 outside the range are
+    dropped."""
+    lo, hi = overlap_range
+    ranked = []
+    for _ in range(cfg.num_candidates):
+        try:
+            spread, width = rng.choice([1.0, 2.0, 3.0]), rng.choice([1.0, 2.0, 4.0, 2 * np.pi])
+            poses_b = sample_trajectory(rng, scene, layout, cfg, near=poses_a[0, :3, 3], spread=spread,
+                                        heading=_heading(poses_a[0]), heading_width=width)
+        except ConfigError:
+            continue
+        coarse_b, predicted = _preview(scene, poses_b, cfg, rng)
+        est = estimate_overlap(scene, coarse_a, poses_a, coarse_b, poses_b, cfg) + _ESTIMATE_BIAS
+        few = cfg.point_range is not None and predicted < cfg.point_range[0]
+        if lo - 0.1 <= est <= hi + 0.1:
+            ranked.append((abs(est - target) - (lo <= est <= hi) + few, est, poses_b))
+    ranked.sort(key=lambda c: c[0])
+    return [(est, poses) for _, est, poses in ranked]
 
 
 def _heading(pose: np.ndarray) -> float:

@@ -71,7 +71,8 @@ class OutdoorConfig:
         """(num_beams,) beam elevations in radians, top first."""
         hi, mid_hi, mid_lo, lo = self.elevation_deg
         n_up = self.num_beams // 2
-        return np.radians(np.concatenate([np.linspace(hi, mid_hi, n_up), np.linspace(mid_lo, lo, self.num_beams - n_up)]))
+        upper, lower = np.linspace(hi, mid_hi, n_up), np.linspace(mid_lo, lo, self.num_beams - n_up)
+        return np.radians(np.concatenate([upper, lower]))
 
 
 # --------------------------------------------------------------------------------------------- street
@@ -85,7 +86,8 @@ class Street:
     lane_y: float
 
 
-def make_street(rng: np.random.Generator, config: OutdoorConfig | None = None, clear_span=(-10.0, 30.0)) -> tuple[Scene, Street]:
+def make_street(rng: np.random.Generator, config: OutdoorConfig | None = None,
+                clear_span: tuple[float, float] = (-10.0, 30.0)) -> tuple[Scene, Street]:
     """A random street scene; the ego lane is kept free of obstacles over ``clear_span`` (x, metres).
 
     Each side of the road gets a style: ``urban`` (near-contiguous blocks at the sidewalk), ``residential``
@@ -154,22 +156,27 @@ def _roadside(b, rng, side, y_line, x0, x1, style) -> None:
             continue
         if rng.random() < 0.8:  # hedge, fence or low wall at the plot line
             tag = VEGETATION if rng.random() < 0.5 else 0
-            b.add_box((x + w / 2, side * (y_line + 0.3), 0.5), (w - 0.5, rng.uniform(0.05, 0.8), rng.uniform(0.6, 1.8)), tag=tag)
+            size = (w - 0.5, rng.uniform(0.05, 0.8), rng.uniform(0.6, 1.8))
+            b.add_box((x + w / 2, side * (y_line + 0.3), 0.5), size, tag=tag)
         if style == "residential" and rng.random() < 0.85:
             hw = w * rng.uniform(0.5, 0.8)
             setback = rng.uniform(3.0, 9.0)
-            _building(b, rng, x + (w - hw) / 2, hw, side * (y_line + setback), side, rng.uniform(7.0, 12.0), rng.uniform(4.0, 10.0))
+            _building(b, rng, x + (w - hw) / 2, hw, side * (y_line + setback), side, rng.uniform(7.0, 12.0),
+                      rng.uniform(4.0, 10.0))
             if rng.random() < 0.5:  # second row behind
-                _building(b, rng, x + rng.uniform(0, w / 2), w * rng.uniform(0.3, 0.6), side * (y_line + setback + rng.uniform(20.0, 30.0)),
+                back = side * (y_line + setback + rng.uniform(20.0, 30.0))
+                _building(b, rng, x + rng.uniform(0, w / 2), w * rng.uniform(0.3, 0.6), back,
                           side, rng.uniform(7.0, 12.0), rng.uniform(4.0, 12.0))
             if rng.random() < 0.4:  # car in the driveway
-                _car(b, rng, x + rng.uniform(1.0, 3.0), side * (y_line + rng.uniform(3.0, setback + 1.0)), np.pi / 2 + rng.normal(0, 0.1))
+                drive_y = side * (y_line + rng.uniform(3.0, setback + 1.0))
+                _car(b, rng, x + rng.uniform(1.0, 3.0), drive_y, np.pi / 2 + rng.normal(0, 0.1))
         for _ in range(int(rng.integers(2, 9 if style == "residential" else 16))):  # garden / park trees, bushes
             tx, ty = x + rng.uniform(0.5, w - 0.5), side * (y_line + rng.uniform(1.0, 20.0))
             if rng.random() < 0.6:
                 _tree(b, rng, tx, ty)
             else:
-                b.add_ellipsoid((tx, ty, 0.5), rng.uniform(0.5, 1.5, 3) * (1, 1, 0.8), rng.uniform(0, np.pi), tag=VEGETATION)
+                radii = rng.uniform(0.5, 1.5, 3) * (1, 1, 0.8)
+                b.add_ellipsoid((tx, ty, 0.5), radii, rng.uniform(0, np.pi), tag=VEGETATION)
         x += w
     x = x0
     while style != "urban" and x < x1:  # background row closing off the far views
@@ -194,7 +201,10 @@ def _building(b, rng, x, w, near_y, side, depth, height) -> None:
 def _car(b, rng, x, y, yaw) -> None:
     g = SceneBuilder()
     van = rng.random() < 0.15
-    length, width = (rng.uniform(5.0, 7.0), rng.uniform(2.0, 2.3)) if van else (rng.uniform(3.8, 4.9), rng.uniform(1.7, 1.95))
+    if van:
+        length, width = rng.uniform(5.0, 7.0), rng.uniform(2.0, 2.3)
+    else:
+        length, width = rng.uniform(3.8, 4.9), rng.uniform(1.7, 1.95)
     top = rng.uniform(2.2, 2.8) if van else rng.uniform(0.95, 1.1)
     g.add_box((0.0, 0.0, 0.3 + (top - 0.3) / 2), (length, width, top - 0.3))
     if not van:
@@ -210,7 +220,8 @@ def _parked_cars(b, rng, side, road_half, x0, x1) -> None:
     x = x0
     while x < x1:
         if rng.random() < 0.55:
-            _car(b, rng, x + 2.5, side * (road_half - rng.uniform(1.0, 1.3)), rng.normal(0, 0.04) + rng.choice([0, np.pi]))
+            y = side * (road_half - rng.uniform(1.0, 1.3))
+            _car(b, rng, x + 2.5, y, rng.normal(0, 0.04) + rng.choice([0, np.pi]))
             x += 5.0 + rng.uniform(0.5, 3.0)
         else:
             x += rng.uniform(3.0, 12.0)
@@ -241,7 +252,8 @@ def _street_furniture(b, rng, side, road_half, walk, kerb, x0, x1) -> None:
         if u < 0.45:
             _tree(b, rng, x, y)
         elif u < 0.65:
-            b.add_ellipsoid((x, y, kerb + 0.4), rng.uniform(0.4, 1.2, 3) * (1, 1, 0.7), rng.uniform(0, np.pi), tag=VEGETATION)
+            radii = rng.uniform(0.4, 1.2, 3) * (1, 1, 0.7)
+            b.add_ellipsoid((x, y, kerb + 0.4), radii, rng.uniform(0, np.pi), tag=VEGETATION)
         elif u < 0.8:
             b.add_cylinder(x, edge, 0.04, 0.0, 2.6)
             b.add_box((x, edge, 2.3), (0.05, rng.uniform(0.5, 0.9), rng.uniform(0.5, 0.9)))

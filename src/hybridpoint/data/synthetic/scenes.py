@@ -8,10 +8,11 @@ A :class:`Scene` holds four primitive kinds, each stored as a float64 parameter 
 - ellipsoids: centre, semi-axes, yaw (spheres have equal axes; crowns, clutter);
 - rectangles: centre, unit normal, in-plane axis ``u`` (``v = n x u``), half sizes (``inf`` = a plane).
 
-:func:`raycast` culls primitives per *bundle* of consecutive rays (a cone around the bundle's rays against
-each primitive's bounding sphere) and evaluates the closed-form hits only for the surviving (bundle,
-primitive) pairs, in chunks that bound memory. Pass rays in a spatially coherent order (image tiles, see
-:func:`tile_order`) for effective culling; any order gives the same result.
+:func:`raycast` culls primitives per *bundle* of consecutive rays (the bundle's cone against each
+primitive's bounding sphere, then its axis ray against the primitive's bounding box grown by the cone's
+radius; conservative, see :func:`_bundle_pairs`) and evaluates the closed-form hits only for the
+surviving (bundle, primitive) pairs, in chunks that bound memory. Pass rays in a spatially coherent order
+(image tiles, see :func:`tile_order`) for effective culling; any order gives the same result.
 """
 
 from __future__ import annotations
@@ -276,7 +277,8 @@ def bounding_boxes(kind: str, p: np.ndarray) -> np.ndarray:
     else:
         u, v = p[:, 6:9], np.cross(p[:, 3:6], p[:, 6:9])
         with np.errstate(invalid="ignore"):  # inf * 0 on infinite planes
-            out[:, 3:6] = np.nan_to_num(np.abs(u) * p[:, 9:10], nan=0.0) + np.nan_to_num(np.abs(v) * p[:, 10:11], nan=0.0)
+            out[:, 3:6] = np.nan_to_num(np.abs(u) * p[:, 9:10], nan=0.0)
+            out[:, 3:6] += np.nan_to_num(np.abs(v) * p[:, 10:11], nan=0.0)
         out[:, :3] = p[:, :3]
     return out
 
@@ -376,7 +378,8 @@ def _bundle_pairs(centre, spread, axis, half, kind, prm, max_depth) -> tuple[np.
     far = np.minimum(max_depth, dist[b_idx, p_idx] + rad[b_idx, p_idx])
     chord = 2.0 * np.sin(0.5 * half[b_idx])
     grow = spread[b_idx] + np.where(chord > 0, far * chord, 0.0)
-    q, e = _local(tuple(centre[b_idx, i : i + 1] for i in range(3)), tuple(axis[b_idx, i : i + 1] for i in range(3)), box)
+    origin = tuple(centre[b_idx, i : i + 1] for i in range(3))
+    q, e = _local(origin, tuple(axis[b_idx, i : i + 1] for i in range(3)), box)
     with np.errstate(invalid="ignore", over="ignore"):
         tnear, tfar = _slabs(q, e, tuple(box[..., 3 + i] + grow[:, None] for i in range(3)))
     keep = ((tnear <= tfar) & (tfar >= 0) & (tnear <= far[:, None]))[:, 0]
@@ -419,8 +422,8 @@ def _cell_keys(points: np.ndarray, voxel: float) -> np.ndarray:
 
 def overlap_ratio(ref: np.ndarray, src: np.ndarray, transform: np.ndarray, radius: float) -> float:
     """``min`` over both directions of the fraction of points with a partner within ``radius`` once src is
-    mapped by ``transform`` (ref = R @ src + t). This is the 3DMatch-style ratio the project quotes; on the
-    real 3DMatch pairs with ``radius = 0.0375`` it lands within ~0.01-0.03 below the metadata value."""
+    mapped by ``transform`` (ref = R @ src + t). This is the 3DMatch-style ratio the project quotes; on four
+    real 3DMatch test pairs with ``radius = 0.0375`` it is 0.005-0.035 below the metadata value."""
     moved = apply_transform(src, transform)
     d_src, _ = cKDTree(ref).query(moved, distance_upper_bound=radius)
     d_ref, _ = cKDTree(moved).query(ref, distance_upper_bound=radius)

@@ -1,0 +1,98 @@
+"""End-to-end speed and memory of ``hybridpoint.register``, per stage.
+
+Cases (each in its own subprocess, so peak RSS is that case's alone):
+  demo   the GeoTransformer demo pair (shared/parity/hybridpoint_3dmatch) with the full official 3DMatch model
+         (the parity weights: same architecture and size as the released checkpoint).
+  kitti  a KITTI-size pair (shared/data/kitti_scans 000000 vs 000001 after a 0.3 m voxel grid) with the full
+         official KITTI architecture (random weights; neighbour limits calibrated on the pair).
+
+Usage: python benchmarks/bench_pipeline.py [--repeats 5] [--threads 2] [--cases demo kitti] [--device cpu]
+Targets (issue 3, 2 threads): demo ≤ 1.5 s median (stretch 1.0 s), ≤ 1 GB; KITTI-size ≤ 6 s, ≤ 2 GB.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+STAGES = ["preprocess", "backbone", "transformer", "coarse_matching", "fine_matching", "registration", "total"]
+
+
+def run_case(name: str, repeats: int, threads: int, device: str) -> dict:
+    import numpy as np
+    import torch
+
+    import hybridpoint
+    from hybridpoint.data.grid import grid_subsample
+    from hybridpoint.data.pyramid import calibrate_neighbor_limits
+    from hybridpoint.model.checkpoint import create_model, load_checkpoint
+
+    torch.set_num_threads(threads)
+    if name == "demo":
+        case = SHARED / "parity" / "hybridpoint_3dmatch"
+        model = load_checkpoint(case / "weights.pth.tar", config=case / "config.json")
+        inp = np.load(case / "input.npz")
+        src, ref = inp["src_points"], inp["ref_points"]
+    else:
+        scans = SHARED / "data" / "kitti_scans"
+        clouds = []
+        for frame in ("000000", "000001"):
+            raw = np.fromfile(scans / f"{frame}.bin", dtype=np.float32).reshape(-1, 4)[:, :3]
+            pts, _ = grid_subsample(np.ascontiguousarray(raw), np.array([len(raw)]), 0.3)
+            clouds.append(pts)
+        ref, src = clouds
+        cfg = hybridpoint.get_config("kitti")
+        cfg.pyramid.neighbor_limits = calibrate_neighbor_limits([[ref, src]], cfg)
+        model = create_model(cfg, seed=0)
+    model = model.to(device).eval()
+    records = []
+    for _ in range(repeats + 1):  # the first run warms up
+        start = time.perf_counter()
+        result = hybridpoint.register(src, ref, model, voxelize=False)
+        if device.startswith("cuda"):
+            torch.cuda.synchronize()
+        result.timings["total"] = time.perf_counter() - start
+        records.append(result.timings)
+    records = records[1:]
+    peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    med = {k: statistics.median(r.get(k, 0.0) for r in records) for k in STAGES}
+    return {"case": name, "points": [len(ref), len(src)], "median_s": med,
+            "min_total_s": min(r["total"] for r in records), "peak_rss_mb": peak_mb, "threads": threads,
+            "repeats": repeats, "num_correspondences": int(len(result.corr_scores))}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--cases", nargs="+", default=["demo", "kitti"])
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--child", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.child:
+        print(json.dumps(run_case(args.child, args.repeats, args.threads, args.device)))
+        return
+    print(f"{'case':6s} {'points':>15s} " + " ".join(f"{s[:11]:>11s}" for s in STAGES) + "   min   peak MB")
+    for name in args.cases:
+        proc = subprocess.run([sys.executable, __file__, "--child", name, "--repeats", str(args.repeats),
+                               "--threads", str(args.threads), "--device", args.device],
+                              capture_output=True, text=True)
+        if proc.returncode != 0:
+            print(f"{name}: failed\n{proc.stderr}", file=sys.stderr)
+            continue
+        r = json.loads(proc.stdout.strip().splitlines()[-1])
+        pts = f"{r['points'][0]}+{r['points'][1]}"
+        print(f"{name:6s} {pts:>15s} " + " ".join(f"{r['median_s'][s]:11.3f}" for s in STAGES)
+              + f" {r['min_total_s']:5.2f} {r['peak_rss_mb']:8.0f}")
+    print(f"(median of {args.repeats} runs after one warm-up, {args.threads} threads, device {args.device}; seconds)")
+
+
+if __name__ == "__main__":
+    main()
