@@ -205,7 +205,8 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
     src_pts, src_off = prepare_cloud(src, "src", cfg, voxelize, scale)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        pyramid = build_pyramid([ref_pts, src_pts], cfg, neighbor_limits=neighbor_limits, grid_order="reference")
+        # upsampling[0] is computed by the reference but never read by the decoder.
+        pyramid = build_pyramid([ref_pts, src_pts], cfg, neighbor_limits=neighbor_limits, full_upsampling=False)
     for w in caught:
         warnings.warn(str(w.message), stacklevel=2)
     batch = pyramid.to_torch(dev)

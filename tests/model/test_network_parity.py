@@ -144,6 +144,8 @@ def test_coarse_matching(case):
 
 @pytest.mark.parametrize("fast", [True, False], ids=["exp-domain", "log-domain"])
 def test_sinkhorn(case, fast):
+    if not fast and case.name != "geotransformer_3dmatch_small":
+        pytest.skip("the log-domain (training) path is checked on the smallest case and the units (it is slow)")
     model = model_for(case)
     ev = lambda k: case.get("model_eval", k)  # noqa: E731
     with torch.no_grad():

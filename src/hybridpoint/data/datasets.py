@@ -29,6 +29,7 @@ from typing import Any, Iterator, Sequence
 
 import numpy as np
 from scipy.spatial.transform import Rotation
+from torch.utils.data import Dataset
 
 from ..config import Config, TrainConfig, get_config
 from ..errors import FileFormatError, HybridPointError, PointCloudError
@@ -136,8 +137,8 @@ def augment_kitti(ref: np.ndarray, src: np.ndarray, transform: np.ndarray, rng: 
 # ------------------------------------------------------------------------------------------------ datasets
 
 
-class PairDataset:
-    """Base class: ``dataset[i]`` or ``dataset[(i, epoch)]`` → a sample dict, or a :class:`SkippedSample`.
+class PairDataset(Dataset):
+    """Base class (a map-style torch ``Dataset``): ``dataset[i]`` or ``dataset[(i, epoch)]`` → a sample dict, or a :class:`SkippedSample`.
 
     Subclasses implement ``__len__`` and ``load(index, rng) -> sample`` (raising a HybridPointError that names
     the file for a bad sample). ``augment`` switches the training augmentation and the random point limit on.

@@ -82,25 +82,14 @@ def _unordered_map_order(keys: np.ndarray) -> np.ndarray:
 def _running_barycentres(points: np.ndarray, inverse: np.ndarray, counts: np.ndarray) -> np.ndarray:
     """Per-cell float32 running sum in input order times ``float32(1/count)``: (M, 3) float32.
 
-    Points are grouped by cell (stable, so each cell keeps input order) and cells sorted by decreasing count,
-    so step j adds the j-th point of every cell that has more than j points: one vectorised add per step,
-    ``max(counts)`` steps, exactly the reference's sequential float32 accumulation.
+    ``np.add.at`` is unbuffered and visits the points in order, so each cell's float32 sum is accumulated
+    exactly like the C++ loop, starting from +0.0 (``np.sum``/``reduceat`` would sum pairwise instead).
     """
-    by_cell = np.argsort(inverse, kind="stable")
-    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    rank = np.argsort(-counts, kind="stable")  # cells with most points first
-    sorted_counts = counts[rank]
-    grouped = points[by_cell]
-    base = starts[rank]
-    sums = grouped[base] + np.float32(0)  # the C++ sum starts at +0.0, so a lone -0.0 becomes +0.0
-    # active[j] = number of cells with more than j points (sorted_counts is non-increasing).
-    active = np.searchsorted(-sorted_counts, -np.arange(1, int(sorted_counts[0])), side="left")
-    for j, n_active in enumerate(active, start=1):
-        sums[:n_active] += grouped[base[:n_active] + j]
-    scale = (1.0 / sorted_counts.astype(np.float64)).astype(np.float32)  # C++: float(1.0 / count)
-    out = np.empty_like(sums)
-    out[rank] = sums * scale[:, None]
-    return out
+    sums = np.zeros((3, len(counts)), dtype=np.float32)
+    for axis in range(3):
+        np.add.at(sums[axis], inverse, np.ascontiguousarray(points[:, axis]))
+    scale = (1.0 / counts.astype(np.float64)).astype(np.float32)  # C++: float(1.0 / count)
+    return (sums * scale).T.copy()
 
 
 def _subsample_one(points: np.ndarray, voxel_size: float, order: GridOrder) -> np.ndarray:
@@ -126,7 +115,10 @@ def grid_subsample(
         lengths: (B,) int64 point counts, each >= 1.
         voxel_size: cell edge in the points' unit (> 0).
         order: ``"sorted"`` (ascending cell key, fastest) or ``"reference"`` (the C++ extension's
-            ``unordered_map`` order). Values are bitwise the reference's in both orders.
+            ``unordered_map`` order). For the same input, values are bitwise the reference's in both orders.
+            But a barycentre depends on the ORDER of its input points (float32 running sum), so a pyramid
+            built in sorted order differs from the reference by float32 round-off from level 2 on, and
+            order-sensitive later stages (ISS round-off, NMS ties) need ``"reference"`` for bitwise parity.
 
     Returns:
         ``(points (M, 3) float32, lengths (B,) int64)``: one barycentre per occupied cell, cloud by cloud.
@@ -140,7 +132,8 @@ def grid_subsample(
     if points.ndim != 2 or points.shape[1] != 3:
         raise PointCloudError(f"points must have shape (N, 3), got {points.shape}")
     if lengths.sum() != len(points) or (lengths < 1).any():
-        raise PointCloudError(f"cloud lengths {lengths.tolist()} do not split {len(points)} points into non-empty clouds")
+        raise PointCloudError(
+            f"cloud lengths {lengths.tolist()} do not split {len(points)} points into non-empty clouds")
     bounds = np.concatenate([[0], np.cumsum(lengths)])
     parts = [_subsample_one(points[a:b], voxel_size, order) for a, b in zip(bounds[:-1], bounds[1:])]
     return np.concatenate(parts), np.array([len(p) for p in parts], dtype=np.int64)

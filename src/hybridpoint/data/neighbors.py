@@ -61,12 +61,19 @@ def _sq_dist_f32(a_xyz: np.ndarray, b_xyz: np.ndarray, a_idx: np.ndarray, b_idx:
     return dist
 
 
-def _pack(rows: np.ndarray, cols: np.ndarray, dist: np.ndarray, n_cols: int) -> np.ndarray:
-    """uint64 keys ``row | distance bits | col`` that sort by row, then distance, then column."""
+_SENTINEL = np.uint64(2**64 - 1)  # sorts after every key (a real key's distance field is never all ones: NaN)
+
+
+def _pack(rows: np.ndarray, cols: np.ndarray, dist: np.ndarray, n_cols: int, tail: int) -> np.ndarray:
+    """uint64 keys ``row | distance bits | col`` that sort by row, then distance, then column, followed by
+    ``tail`` sentinels (they let :meth:`_Rows.fill` read ``tail`` slots past the last row without clipping)."""
     col_bits = _bits(n_cols)
-    key = rows.view(np.uint64) << np.uint64(_DIST_BITS + col_bits)
-    key |= dist.view(np.uint32).astype(np.uint64) << np.uint64(col_bits)
-    key |= cols.view(np.uint64)
+    key = np.empty(len(rows) + tail, dtype=np.uint64)
+    head = key[:len(rows)]
+    np.left_shift(rows.view(np.uint64), np.uint64(_DIST_BITS + col_bits), out=head)
+    head |= dist.view(np.uint32).astype(np.uint64) << np.uint64(col_bits)
+    head |= cols.view(np.uint64)
+    key[len(rows):] = _SENTINEL
     return key
 
 
@@ -74,11 +81,11 @@ class _Rows:
     """One cloud's neighbour rows as SORTED keys (row starts from a binary search), laid out only by
     :meth:`fill`, so that the stacked matrix of all clouds is allocated once."""
 
-    def __init__(self, key: np.ndarray, n_rows: int, n_cols: int):
-        self.key, self.col_bits = key, _bits(n_cols)
+    def __init__(self, key: np.ndarray, n_rows: int, n_cols: int, tail: int):
+        self.key, self.n_rows, self.col_bits, self.tail = key, n_rows, _bits(n_cols), tail
         row_keys = np.arange(n_rows, dtype=np.uint64) << np.uint64(_DIST_BITS + self.col_bits)  # n_rows may not fit
         self.starts = np.searchsorted(key, row_keys)
-        self.counts = np.diff(self.starts, append=len(key))
+        self.counts = np.diff(self.starts, append=len(key) - tail)
 
     def width(self, limit: int | None) -> int:
         width = int(self.counts.max(initial=0))
@@ -91,21 +98,27 @@ class _Rows:
         if width == 0:
             return
         index = self.starts[:, None] + np.arange(width)
-        np.minimum(index, len(self.key) - 1, out=index)
-        found = np.take(self.key, index)
+        if self.tail < width:
+            np.minimum(index, len(self.key) - 1, out=index)
+        if width == out.shape[1]:  # contiguous: gather straight into the output
+            found = out.view(np.uint64)
+            np.take(self.key, index, out=found)
+        else:
+            found = np.take(self.key, index)
         found &= np.uint64((1 << self.col_bits) - 1)
         found = found.view(np.int64)
         if offset:
             found += offset
         np.putmask(found, np.arange(width) >= self.counts[:, None], pad)
-        out[:, :width] = found
+        if width != out.shape[1]:
+            out[:, :width] = found
 
 
 class _Dense:
     """Rows already laid out (the blocked path for very large clouds): (n_rows, w) local columns."""
 
     def __init__(self, rows: np.ndarray, n_cols: int):
-        self.rows, self.n_cols = rows, n_cols
+        self.rows, self.n_rows, self.n_cols = rows, len(rows), n_cols
 
     def width(self, limit: int | None) -> int:
         return self.rows.shape[1]
@@ -115,31 +128,69 @@ class _Dense:
         out[:, :self.rows.shape[1]] = np.where(self.rows < self.n_cols, self.rows + offset, pad)
 
 
-def _rows_from_pairs(rows: np.ndarray, cols: np.ndarray, dist: np.ndarray, n_rows: int, n_cols: int) -> _Rows:
+def _rows_from_pairs(rows: np.ndarray, cols: np.ndarray, dist: np.ndarray, n_rows: int, n_cols: int,
+                     limit: int | None) -> _Rows:
     """Sorted rows from (row, col, float32 squared distance) pairs (int64, int64, float32)."""
-    key = _pack(rows, cols, dist, n_cols)
+    tail = limit or 0
+    key = _pack(rows, cols, dist, n_cols, tail)
     key.sort()
-    return _Rows(key, n_rows, n_cols)
+    return _Rows(key, n_rows, n_cols, tail)
 
 
-def _layout(parts: list, limit: int | None, offsets: np.ndarray, pad: int) -> np.ndarray:
+class _Blocks:
+    """Consecutive row blocks of one cloud (for clouds whose row and column indices do not pack together)."""
+
+    def __init__(self, blocks: list[_Rows]):
+        self.blocks, self.n_rows = blocks, sum(b.n_rows for b in blocks)
+
+    def width(self, limit: int | None) -> int:
+        return max((b.width(limit) for b in self.blocks), default=0)
+
+    def fill(self, out: np.ndarray, limit: int | None, offset: int, pad: int) -> None:
+        start = 0
+        for block in self.blocks:
+            block.fill(out[start:start + block.n_rows], limit, offset, pad)
+            start += block.n_rows
+
+
+def _sorted_rows(rows: np.ndarray, cols: np.ndarray, dist: np.ndarray, n_rows: int, n_cols: int,
+                 limit: int | None) -> _Rows | _Blocks:
+    """:func:`_rows_from_pairs`, split into row blocks (one O(n) radix partition) when the keys would not
+    fit in 64 bits."""
+    block_bits = 64 - _DIST_BITS - _bits(n_cols)
+    if _bits(n_rows) <= block_bits:
+        return _rows_from_pairs(rows, cols, dist, n_rows, n_cols, limit)
+    size, n_blocks = 1 << block_bits, -(-n_rows // (1 << block_bits))
+    block = (rows >> block_bits).astype(np.uint16 if n_blocks <= 1 << 16 else np.uint32)
+    order = np.argsort(block, kind="stable")  # radix sort for 16-bit keys
+    bounds = np.concatenate([[0], np.cumsum(np.bincount(block, minlength=n_blocks))])
+    rows, cols, dist = np.take(rows, order), np.take(cols, order), np.take(dist, order)
+    return _Blocks([
+        _rows_from_pairs(rows[a:b] - k * size, cols[a:b], dist[a:b], min(size, n_rows - k * size), n_cols, limit)
+        for k, (a, b) in enumerate(zip(bounds[:-1], bounds[1:]))])
+
+
+def _layout(parts: list[_Rows | _Dense | _Blocks], limit: int | None, offsets: np.ndarray, pad: int) -> np.ndarray:
     """Stack per-cloud rows into one (sum n_rows, W) int64 matrix of global indices padded with ``pad``."""
     width = max((p.width(limit) for p in parts), default=0)
-    sizes = [len(p.rows) if isinstance(p, _Dense) else len(p.starts) for p in parts]
-    out = np.empty((sum(sizes), width), dtype=np.int64)
+    out = np.empty((sum(p.n_rows for p in parts), width), dtype=np.int64)
     start = 0
-    for part, size, offset in zip(parts, sizes, offsets):
-        part.fill(out[start:start + size], limit, int(offset), pad)
-        start += size
+    for part, offset in zip(parts, offsets):
+        part.fill(out[start:start + part.n_rows], limit, int(offset), pad)
+        start += part.n_rows
     return out
 
 
 def _filtered(rows, cols, dist, r2):
+    """The pairs with ``dist < r2`` (take() of the kept positions is 2x faster than boolean indexing)."""
     keep = dist < r2
-    return (rows, cols, dist) if keep.all() else (rows[keep], cols[keep], dist[keep])
+    if keep.all():
+        return rows, cols, dist
+    keep = np.flatnonzero(keep)
+    return np.take(rows, keep), np.take(cols, keep), np.take(dist, keep)
 
 
-def _self_cloud(points: np.ndarray, tree: cKDTree, radius: float) -> _Rows:
+def _self_cloud(points: np.ndarray, tree: cKDTree, radius: float, limit: int | None) -> _Rows | _Blocks:
     """A cloud in itself: each pair i < j is enumerated and measured once (the float32 distance is
     symmetric), then keyed in both directions; every point is its own neighbour at distance 0."""
     n = len(points)
@@ -147,14 +198,20 @@ def _self_cloud(points: np.ndarray, tree: cKDTree, radius: float) -> _Rows:
     i, j = np.ascontiguousarray(tree.query_pairs(bound, output_type="ndarray").T)
     xyz = np.ascontiguousarray(points.T)
     i, j, dist = _filtered(i, j, _sq_dist_f32(xyz, xyz, i, j), r2)
+    if 2 * _bits(n) + _DIST_BITS > 64:
+        diag = np.arange(n)
+        return _sorted_rows(np.concatenate([i, j, diag]), np.concatenate([j, i, diag]),
+                            np.concatenate([dist, dist, np.zeros(n, np.float32)]), n, n, limit)
     col_bits = _bits(n)
     shift = np.uint64(_DIST_BITS + col_bits)
     middle = dist.view(np.uint32).astype(np.uint64) << np.uint64(col_bits)
     i, j = i.view(np.uint64), j.view(np.uint64)
     diag = np.arange(n, dtype=np.uint64)
-    key = np.concatenate([(i << shift) | middle | j, (j << shift) | middle | i, (diag << shift) | diag])
+    tail = limit or 0
+    key = np.concatenate([(i << shift) | middle | j, (j << shift) | middle | i, (diag << shift) | diag,
+                          np.full(tail, _SENTINEL)])
     key.sort()
-    return _Rows(key, n, n)
+    return _Rows(key, n, n, tail)
 
 
 def _cross_pairs(q_tree: cKDTree, s_tree: cKDTree, bound: float) -> tuple[np.ndarray, np.ndarray]:
@@ -171,7 +228,7 @@ def _cross_cloud(queries: np.ndarray, supports: np.ndarray, q_tree: cKDTree | No
     if n_q <= block:
         rows, cols = _cross_pairs(q_tree if q_tree is not None else _tree(queries), s_tree, bound)
         dist = _sq_dist_f32(q_xyz, s_xyz, rows, cols)
-        return _rows_from_pairs(*_filtered(rows, cols, dist, r2), n_q, n_s)
+        return _rows_from_pairs(*_filtered(rows, cols, dist, r2), n_q, n_s, limit)
     # Very large clouds: spatially compact query blocks (z slabs) keep keys packable and temporaries small.
     order = np.argsort(queries[:, 2], kind="stable")
     blocks = [order[start:start + block] for start in range(0, n_q, block)]
@@ -179,7 +236,7 @@ def _cross_cloud(queries: np.ndarray, supports: np.ndarray, q_tree: cKDTree | No
     for idx in blocks:
         rows, cols = _cross_pairs(_tree(queries[idx]), s_tree, bound)
         dist = _sq_dist_f32(q_xyz, s_xyz, np.take(idx, rows), cols)
-        parts.append(_rows_from_pairs(*_filtered(rows, cols, dist, r2), len(idx), n_s))
+        parts.append(_rows_from_pairs(*_filtered(rows, cols, dist, r2), len(idx), n_s, limit))
     local = _layout(parts, limit, np.zeros(len(parts), dtype=np.int64), n_s)
     out = np.empty_like(local)
     out[np.concatenate(blocks)] = local
@@ -248,8 +305,8 @@ def radius_neighbors(
     for b, (q, s) in enumerate(zip(_split(queries, q_lengths), _split(supports, s_lengths))):
         if len(q) == 0 or len(s) == 0:
             parts.append(_empty(len(q), len(s)))
-        elif self_search and _packable(len(s), len(s)):
-            parts.append(_self_cloud(s, s_trees[b], radius))
+        elif self_search:
+            parts.append(_self_cloud(s, s_trees[b], radius, limit))
         else:
             parts.append(_cross_cloud(q, s, q_trees[b] if q_trees else None, s_trees[b], radius, limit))
     return _layout(parts, limit, _offsets(s_lengths), len(supports))
@@ -291,9 +348,9 @@ def down_up_neighbors(
             rows, cols = _cross_pairs(f_trees[b], c_trees[b], bound_up)  # rows: fine, cols: coarse
             dist = _sq_dist_f32(np.ascontiguousarray(f.T), np.ascontiguousarray(c.T), rows, cols)
             rows, cols, dist = _filtered(rows, cols, dist, r2_up)
-            near = dist < r2_down
-            downs.append(_rows_from_pairs(cols[near], rows[near], dist[near], len(c), len(f)))
-            ups.append(_rows_from_pairs(rows, cols, dist, len(f), len(c)))
+            ups.append(_rows_from_pairs(rows, cols, dist, len(f), len(c), up_limit))
+            rows, cols, dist = _filtered(rows, cols, dist, r2_down)
+            downs.append(_rows_from_pairs(cols, rows, dist, len(c), len(f), down_limit))
     return (_layout(downs, down_limit, _offsets(f_lengths), len(fine)),
             _layout(ups, up_limit, _offsets(c_lengths), len(coarse)))
 

@@ -127,7 +127,8 @@ def _workers(workers: int | None) -> int:
     return max(1, min(4, os.cpu_count() or 1) if workers is None else workers)
 
 
-def _grid_levels(arrays: list[np.ndarray], config: Config, grid_order: GridOrder):
+def _grid_levels(arrays: list[np.ndarray], config: Config,
+                 grid_order: GridOrder) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """Level 0 = the stacked clouds; level i = grid subsampling of level i-1 at ``voxel_size(i)``."""
     points = [np.concatenate(arrays)]
     lengths = [np.array([len(a) for a in arrays], dtype=np.int64)]
@@ -170,13 +171,15 @@ def _sample_nodes(pool: ThreadPoolExecutor, sampler: NodeSampler, iss_inputs: li
 
 
 def _searches(pool: ThreadPoolExecutor, points: list[np.ndarray], lengths: list[np.ndarray], config: Config,
-              limits: list[int], neighbors_only: bool, full_upsampling: bool):
+              limits: list[int], neighbors_only: bool,
+              full_upsampling: bool) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
     """All radius searches of the pyramid (REFERENCE §1), independent ones in threads."""
     stages, radius = len(points), config.pyramid.radius
     trees = [job.result() for job in [pool.submit(build_trees, p, n) for p, n in zip(points, lengths)]]
 
     def self_search(i: int) -> np.ndarray:
-        return radius_neighbors(points[i], points[i], lengths[i], lengths[i], radius(i), limits[i], trees[i], trees[i])
+        return radius_neighbors(points[i], points[i], lengths[i], lengths[i], radius(i), limits[i],
+                                trees[i], trees[i])
 
     def cross_searches(i: int) -> tuple[np.ndarray, np.ndarray]:
         if i == 0 and not full_upsampling:
@@ -239,7 +242,7 @@ def build_pyramid(
     config: Config,
     neighbor_limits: Sequence[int] | None = None,
     node_sampler: NodeSampler | None = None,
-    grid_order: GridOrder = "sorted",
+    grid_order: GridOrder = "reference",
     *,
     workers: int | None = None,
     timings: dict[str, float] | None = None,
@@ -255,8 +258,10 @@ def build_pyramid(
         node_sampler: ``(iss_points, grid_points, config.sampler) -> (nodes (M, 3) float32, num_salient)``
             called per cloud with its levels S-2 and S-1; default
             :func:`hybridpoint.data.hybrid.sample_nodes` (superpoint mode: the grid points, no ISS).
-        grid_order: ``"sorted"`` (fast) or ``"reference"`` (the C++ extension's point order, needed for
-            bitwise parity of order-sensitive later stages).
+        grid_order: ``"sorted"`` or ``"reference"`` (the C++ extension's point order; ~5 ms more on the demo
+            pair). Barycentres depend on the order of their input points, so in sorted order the levels >= 2
+            differ from the reference by float32 round-off and the hybrid nodes may differ where ISS is
+            round-off sensitive; use ``"reference"`` for bitwise parity.
         workers: threads for the independent per-cloud / per-level work (default ``min(4, cpu_count)``).
         timings: if given, filled with the wall-clock seconds of the stages ``grid``, ``nodes``, ``neighbors``.
         full_upsampling: ``False`` skips ``upsampling[0]`` (level-0 queries into level 1, about a third of the
@@ -278,7 +283,7 @@ def calibrate_neighbor_limits(
     keep_ratio: float = 0.8,
     sample_threshold: int = 2000,
     node_sampler: NodeSampler | None = None,
-    grid_order: GridOrder = "sorted",
+    grid_order: GridOrder = "reference",
 ) -> list[int]:
     """Per-stage neighbour limits, as GeoTransformer's ``calibrate_neighbors_stack_mode``.
 
