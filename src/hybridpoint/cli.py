@@ -16,6 +16,7 @@ from typing import Optional
 import typer
 
 from .errors import HybridPointError
+from .evaluation.benchmark import evaluate_command
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Register partially overlapping 3D point clouds with HybridPoint.")
@@ -272,6 +273,9 @@ def inspect(
                    f"{info['nonsalient']} non-salient ({info['superpoints']} grid superpoints)")
 
 
+app.command("evaluate")(evaluate_command)
+
+
 @app.command("evaluate-logs")
 def evaluate_logs(
     gt_dir: Path = typer.Argument(..., help="Benchmark folder with <scene>/gt.log and gt.info."),
@@ -318,30 +322,14 @@ def info(as_json: bool = typer.Option(False, "--json", help="Print JSON.")) -> N
 
 
 def main(argv: list[str] | None = None) -> None:
-    """Entry point: typed errors become one-line messages with exit code 2."""
+    """Entry point: the project's typed errors become one-line messages with exit code 2."""
     logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stderr)
     warnings.showwarning = lambda msg, *a, **k: typer.echo(f"hybridpoint: warning: {msg}", err=True)
     try:
-        code = app(args=argv, standalone_mode=False)
-    except typer.Exit as exc:
-        sys.exit(exc.exit_code)
+        app(args=argv)  # standalone: usage errors print a message and exit 2, typer.Exit gives its code
     except HybridPointError as exc:
         typer.echo(f"hybridpoint: error: {exc}", err=True)
         sys.exit(2)
-    except (typer.BadParameter, typer.Abort) as exc:
-        typer.echo(f"hybridpoint: error: {exc}", err=True)
-        sys.exit(2)
-    except Exception as exc:  # click usage errors and anything unexpected
-        import click
-
-        if isinstance(exc, click.exceptions.ClickException):
-            exc.show()
-            sys.exit(exc.exit_code)
-        if isinstance(exc, click.exceptions.Abort):
-            sys.exit(130)
-        raise
-    sys.exit(code if isinstance(code, int) else 0)
-
 
 if __name__ == "__main__":
     main()

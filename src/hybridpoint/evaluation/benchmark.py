@@ -9,8 +9,8 @@ fragments are pre-voxelised and fed as is, like the reference) and scored:
   ``cfg.eval.inlier_ratio_threshold``; the reference Evaluator's RMSE (:func:`rmse_src`) with RR = RMSE <
   ``cfg.eval.rmse_threshold``; RRE / RTE against the metadata ground truth.
 * 3DMatch / 3DLoMatch: the official registration recall with ``gt.info`` (pairs with ``frag_id1 > frag_id0 + 1``,
-  error ``ξᵀΣξ/Σ00 < rmse_threshold²``, recall per scene then over scenes, RRE / RTE over the successful pairs per
-  scene then over scenes, all against the ``gt.log`` poses exactly as :func:`evaluate_logs`); IR / FMR per scene
+  error ``ξᵀΣξ/Σ00 < rmse_threshold²``, recall per scene then over scenes, RRE / RTE over the successful pairs
+  per scene then over scenes, all against the ``gt.log`` poses exactly as :func:`evaluate_logs`); IR / FMR per scene
   then over scenes.
 * KITTI: success = RRE < ``rre_threshold`` (5°) and RTE < ``rte_threshold`` (2 m); plain means over pairs, RRE /
   RTE over the successful pairs (``rre_all`` / ``rte_all``: over every pair).
@@ -483,7 +483,7 @@ def _distributed_device(device: str | None) -> str | None:
 
 
 def evaluate_command(
-    benchmark: Annotated[str, typer.Argument(help="3DMatch, 3DLoMatch or KITTI.")],
+    benchmark: Annotated[str, typer.Option("--benchmark", "-b", help="3DMatch, 3DLoMatch or KITTI.")],
     data: Annotated[Path, typer.Option("--data", help="Folder the metadata's point-cloud paths are relative to.")],
     metadata: Annotated[Path, typer.Option("--metadata", help="Metadata pickle (e.g. metadata/3DMatch.pkl).")],
     output: Annotated[Path, typer.Option("--output", "-o", help="Results folder (est.log, summary.json, "
@@ -504,8 +504,9 @@ def evaluate_command(
 ) -> None:
     """Evaluate a model on 3DMatch / 3DLoMatch / KITTI with the paper's protocol; print the tables.
 
-    Example: hybridpoint evaluate 3DMatch --data data/3DMatch/data --metadata data/3DMatch/metadata/3DMatch.pkl
-    -o results -n 1000 --ransac   (multi-GPU: torchrun --nproc_per_node 4 -m hybridpoint.cli evaluate ...)
+    Example: hybridpoint evaluate --benchmark 3DMatch --data 3DMatch/data --metadata 3DMatch/metadata/3DMatch.pkl -o out -n 1000
+
+    Several GPUs: torchrun --nproc_per_node 4 -m hybridpoint.cli evaluate ... (rank 0 writes and prints).
     """
     from ..api import load_model
 

@@ -73,11 +73,29 @@ class GeometricStructureEmbedding(nn.Module):
     def forward(self, points: torch.Tensor) -> torch.Tensor:
         """(B, N, 3) -> (B, N, N, hidden)."""
         d_idx, a_idx = self.indices(points)
-        emb = self.proj_d(self.embedding(d_idx))
-        a_emb = self.proj_a(self.embedding(a_idx))
-        if a_emb.shape[3] == 0:  # a single node has no angle anchor
+        emb = self._project(self.proj_d, d_idx)
+        if a_idx.shape[3] == 0:  # a single node has no angle anchor
             return emb
-        return emb + (a_emb.max(dim=3)[0] if self.reduction_a == "max" else a_emb.mean(dim=3))
+        if self.reduction_a == "max":
+            # max_k (x_k + b) = max_k x_k + b exactly, so the bias is added once after the running max.
+            a_emb = None
+            for k in range(a_idx.shape[3]):
+                x = self._project(self.proj_a, a_idx[..., k], bias=False)
+                a_emb = x if a_emb is None else torch.maximum(a_emb, x)
+            a_emb = a_emb + self.proj_a.bias
+        else:
+            a_emb = self._project(self.proj_a, a_idx).mean(dim=3)
+        return emb + a_emb
+
+    def _project(self, linear: nn.Linear, indices: torch.Tensor, bias: bool = True) -> torch.Tensor:
+        """``linear(embedding(indices))`` without building the interleaved sin/cos tensor: the embedding is
+        ``[sin ω0 x, cos ω0 x, sin ω1 x, ...]``, so the product splits into a sine and a cosine part."""
+        flat = indices.reshape(-1, 1) * self.embedding.div_term  # (n, D/2)
+        out = torch.sin(flat) @ linear.weight[:, 0::2].T
+        out.addmm_(torch.cos(flat), linear.weight[:, 1::2].T)
+        if bias:
+            out += linear.bias
+        return out.reshape(*indices.shape, -1)
 
 
 def _heads(x: torch.Tensor, h: int) -> torch.Tensor:

@@ -31,6 +31,7 @@ import random
 import shutil
 import sys
 import time
+import warnings
 from functools import partial
 from pathlib import Path
 from typing import Any, Callable
@@ -220,7 +221,7 @@ class Trainer:
         self._open_logs()
         val: dict[str, float] = {}
         try:
-            while self.epoch < self.max_epochs:
+            while self.epoch < self.max_epochs and not self._reached_max_steps():
                 stopped = self._train_epoch()
                 if stopped:
                     break
@@ -251,7 +252,7 @@ class Trainer:
                         bar.set_postfix(loss=f"{record['loss']:.4f}", lr=f"{record['lr']:.2e}")
                 if self.checkpoint_every and self.global_step % self.checkpoint_every == 0:
                     self._checkpoint_due = True  # written once the accumulation window is closed
-                limit = self.max_steps is not None and self.global_step >= self.max_steps
+                limit = self._reached_max_steps()
                 if self._micro == 0 and (self._checkpoint_due or limit):
                     self.save_state()
                 if self.step_callback is not None:
@@ -263,8 +264,13 @@ class Trainer:
                 bar.close()
         return False
 
+    def _reached_max_steps(self) -> bool:
+        return self.max_steps is not None and self.global_step >= self.max_steps
+
     def _end_epoch(self) -> dict[str, float]:
-        self.scheduler.step()
+        with warnings.catch_warnings():  # an epoch whose steps were all skipped made no optimiser step
+            warnings.filterwarnings("ignore", message=r"Detected call of `lr_scheduler.step\(\)` before")
+            self.scheduler.step()
         val = self.validate() if self.val_dataset is not None and len(self.val_dataset) else {}
         if val:
             self._log({"type": "val", "epoch": self.epoch, "step": self.global_step, **val})
@@ -314,7 +320,7 @@ class Trainer:
                 finite = loss is not None and bool(torch.isfinite(loss))
                 if all_true(finite):
                     (loss / self.accumulation_steps).backward()
-                    values = all_reduce_sum([float(losses[k]) for k in LOSS_KEYS] + [1.0])
+                    values = all_reduce_sum([float(losses[k].detach()) for k in LOSS_KEYS] + [1.0])
                     record.update({k: float(v / values[-1]) for k, v in zip(LOSS_KEYS, values[:-1])})
                 else:
                     reason = reason or "non-finite loss"
