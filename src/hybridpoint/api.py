@@ -20,9 +20,11 @@ import torch
 from .config import Config, get_config
 from .data.grid import grid_subsample
 from .data.io import as_points
-from .errors import CheckpointError, ConfigError, PointCloudError
+from .errors import ConfigError, PointCloudError
 from .model.checkpoint import load_checkpoint
 from .model.hybridpoint import HybridPoint
+from .registration.procrustes import apply_transform as _apply
+from .registration.procrustes import inverse_transform
 
 # Coordinates beyond this (in metres) lose float32 precision; such clouds are shifted before the model.
 _CENTER_BEYOND = 1e3
@@ -91,18 +93,13 @@ class RegistrationResult:
 
 
 def apply_transform(points: np.ndarray, transform: np.ndarray) -> np.ndarray:
-    """(N, 3) points mapped by a (4, 4) transform."""
-    points = np.asarray(points, dtype=np.float64)
-    return points @ transform[:3, :3].T + transform[:3, 3]
+    """(N, 3) points mapped by a (4, 4) transform, in float64."""
+    return _apply(np.asarray(points, dtype=np.float64), np.asarray(transform, dtype=np.float64))
 
 
 def invert_transform(transform: np.ndarray) -> np.ndarray:
-    """Inverse of a rigid (4, 4) transform."""
-    rot, trans = transform[:3, :3], transform[:3, 3]
-    out = np.eye(4)
-    out[:3, :3] = rot.T
-    out[:3, 3] = -rot.T @ trans
-    return out
+    """Inverse of a rigid (4, 4) transform, in float64."""
+    return inverse_transform(np.asarray(transform, dtype=np.float64))
 
 
 def default_device() -> torch.device:
@@ -126,9 +123,6 @@ def load_model(weights: str | Path | None = None, config: str | Path | Config | 
 
         weights = default_weights_path(config)
     model = load_checkpoint(weights, config=config)
-    if model.cfg.pyramid.neighbor_limits is None:
-        raise CheckpointError(f"{weights}: the model has no neighbour limits; pass a config that sets "
-                              "pyramid.neighbor_limits (or calibrate them with `hybridpoint calibrate`)")
     return model.to(device).eval()
 
 
@@ -203,6 +197,13 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
     start = time.perf_counter()
     ref_pts, ref_off = prepare_cloud(ref, "ref", cfg, voxelize, scale)
     src_pts, src_off = prepare_cloud(src, "src", cfg, voxelize, scale)
+    if neighbor_limits is None and cfg.pyramid.neighbor_limits is None:
+        from .data.pyramid import calibrate_neighbor_limits
+
+        # Official KITTI checkpoints ship without limits (the reference calibrates on its training set).
+        warnings.warn("the model has no neighbour limits: calibrating them on this pair; pass neighbor_limits "
+                      "(or a config that sets pyramid.neighbor_limits) to match a reference run", stacklevel=2)
+        neighbor_limits = calibrate_neighbor_limits([[ref_pts, src_pts]], cfg)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         # upsampling[0] is computed by the reference but never read by the decoder.

@@ -24,3 +24,7 @@ class CheckpointError(HybridPointError, ValueError):
 
 class RegistrationError(HybridPointError, RuntimeError):
     """Registration could not produce a transform (e.g. no node correspondence)."""
+
+
+class TrainingError(HybridPointError, RuntimeError):
+    """Training cannot go on (diverged: too many consecutive non-finite losses)."""

@@ -166,7 +166,8 @@ def test_3dmatch_noise_and_point_limit(exact_pair_root):
     dist, _ = cKDTree(plain["ref_points"]).query(s["ref_points"])
     assert dist.max() < 0.0025 * np.sqrt(3) + 1e-6
     # the point limit is a training-time (augment) operation only
-    assert len(ThreeDMatchDataset(exact_pair_root, config=cfg.replace(train={"point_limit": 500}))[0]["ref_points"]) == 1500
+    unlimited = ThreeDMatchDataset(exact_pair_root, config=cfg.replace(train={"point_limit": 500}))
+    assert len(unlimited[0]["ref_points"]) == 1500
 
 
 def test_bad_samples_are_skipped_with_a_warning_naming_the_file(tmp_path, caplog):
@@ -254,7 +255,8 @@ def test_kitti_format_and_augmentation(tmp_path):
     for epoch in range(4):
         a = aug[(0, epoch)]
         assert _residual(a) < 2e-4  # scale + independent shifts are folded into the transform
-        scale = np.linalg.norm(np.diff(a["ref_points"][:2], axis=0)) / np.linalg.norm(np.diff(s["ref_points"][:2], axis=0))
+        span = lambda x: np.linalg.norm(np.diff(x["ref_points"][:2], axis=0))  # noqa: E731
+        scale = span(a) / span(s)
         assert 0.8 - 1e-4 <= scale <= 1.2 + 1e-4
         shift = a["ref_points"].mean(0) - scale * s["ref_points"].mean(0)
         assert np.abs(shift).max() <= 2.0 + 1e-3

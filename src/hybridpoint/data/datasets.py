@@ -138,7 +138,8 @@ def augment_kitti(ref: np.ndarray, src: np.ndarray, transform: np.ndarray, rng: 
 
 
 class PairDataset(Dataset):
-    """Base class (a map-style torch ``Dataset``): ``dataset[i]`` or ``dataset[(i, epoch)]`` → a sample dict, or a :class:`SkippedSample`.
+    """Base class (a map-style torch ``Dataset``): ``dataset[i]`` or ``dataset[(i, epoch)]`` → a sample dict,
+    or a :class:`SkippedSample`.
 
     Subclasses implement ``__len__`` and ``load(index, rng) -> sample`` (raising a HybridPointError that names
     the file for a bad sample). ``augment`` switches the training augmentation and the random point limit on.

@@ -66,15 +66,19 @@ class LearnableLogOptimalTransport(nn.Module):
         return scores + u.unsqueeze(2) + v.unsqueeze(1)
 
     def _exp_domain(self, scores, log_mu, log_nu, pad_mask):
-        valid = scores.masked_fill(pad_mask, -torch.inf)
-        shift = valid.amax(dim=(1, 2), keepdim=True)
-        shift = torch.where(torch.isfinite(shift), shift, torch.zeros_like(shift))
-        low = scores.masked_fill(pad_mask, torch.inf).amin(dim=(1, 2), keepdim=True)
-        # float32 keeps every valid exp(score - max) a normal number while the spread stays below 60;
-        # beyond that (rare, trained features with extreme scores) the iteration runs in float64.
-        spread = float((shift - torch.where(torch.isfinite(low), low, shift)).max())
-        dtype = torch.float32 if spread < 60.0 else torch.float64
-        kernel = torch.exp((scores - shift).to(dtype)).masked_fill(pad_mask, 0.0)  # (B, N+1, M+1)
+        # Shift every row by its max r_i, then every column by its max c_j: all entries of exp(S - r - c) are
+        # <= 1 and every valid row and column holds a 1, so no row sum underflows whatever the score range.
+        # The scaling vectors absorb the shifts; the output S + log a + log b is unchanged.
+        masked = scores.masked_fill(pad_mask, -torch.inf)
+        r = masked.amax(dim=2, keepdim=True)
+        r = torch.where(torch.isfinite(r), r, torch.zeros_like(r))
+        c = (masked - r).amax(dim=1, keepdim=True)
+        c = torch.where(torch.isfinite(c), c, torch.zeros_like(c))
+        shifted = masked - r - c
+        # float32 while every valid entry stays a normal number (> e^-80), else float64.
+        low = shifted.masked_fill(pad_mask, 0.0).amin()
+        dtype = torch.float32 if float(low) > -80.0 else torch.float64
+        kernel = torch.exp(shifted.to(dtype))  # masked entries: exp(-inf) = 0
         kernel_t = kernel.transpose(1, 2).contiguous()
         mu, nu = torch.exp(log_mu.to(dtype)), torch.exp(log_nu.to(dtype))
         tiny = torch.finfo(dtype).tiny
@@ -91,6 +95,6 @@ class LearnableLogOptimalTransport(nn.Module):
         finally:
             if flushed:
                 torch.set_flush_denormal(False)
-        out = (scores - shift).double() + torch.log(a.double()).unsqueeze(2) + torch.log(b.double()).unsqueeze(1)
+        out = shifted.double() + torch.log(a.double()).unsqueeze(2) + torch.log(b.double()).unsqueeze(1)
         out = out.masked_fill(pad_mask | ~torch.isfinite(out), -_INF)
         return out.to(scores.dtype)

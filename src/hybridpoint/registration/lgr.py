@@ -63,7 +63,8 @@ def local_to_global_registration(ref_knn_points: torch.Tensor, src_knn_points: t
     Returns:
         all dense correspondences (``nonzero`` row-major order) with their probability, and the transform.
     """
-    score_mat = torch.exp(score_mat)
+    # Non-finite probabilities only come from a broken model (e.g. exploding random weights): drop them.
+    score_mat = torch.exp(score_mat).nan_to_num(nan=0.0, posinf=0.0)
     corr_mat = correspondence_matrix(score_mat, ref_knn_masks, src_knn_masks, cfg.topk, cfg.confidence_threshold,
                                      cfg.mutual)
     if cfg.use_dustbin:

@@ -6,8 +6,10 @@ Launch with ``torchrun`` (one process per GPU or CPU worker)::
 
 Every rank trains on its shard of the trainer's own seeded permutation (:func:`shard_indices`, like
 ``DistributedSampler``); only rank 0 writes checkpoints, history and TensorBoard logs. :class:`Trainer` detects
-an initialised process group and wraps the model itself (``find_unused_parameters=True``: the model's
-``in_project`` layer is frozen, and a pair without patches leaves the fine-matching layers unused).
+an initialised process group and wraps the model itself. The model's unused ``in_project`` layer is frozen
+(``requires_grad=False``, as it never gets a gradient in the reference either), so DDP runs with
+``find_unused_parameters=False``; steps that some rank cannot compute are skipped on all ranks together
+(:func:`all_true`), so the collectives always line up.
 """
 
 from __future__ import annotations

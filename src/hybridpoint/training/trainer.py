@@ -42,7 +42,7 @@ import torch
 from ..config import Config, get_config
 from ..data.datasets import PairDataset, collate_pairs
 from ..data.io import atomic_write
-from ..errors import CheckpointError, HybridPointError
+from ..errors import CheckpointError, ConfigError, HybridPointError, TrainingError
 from ..model.checkpoint import load_state_dict_strict, read_state_dict, save_checkpoint
 from .distributed import all_reduce_sum, all_true, barrier, dist_info, shard_indices
 from .losses import registration_loss
@@ -51,10 +51,6 @@ log = logging.getLogger("hybridpoint.training")
 
 STATE_FORMAT = 1
 LOSS_KEYS = ("loss", "coarse_loss", "fine_loss")
-
-
-class TrainingError(HybridPointError, RuntimeError):
-    """Training cannot go on (diverged: too many consecutive non-finite losses)."""
 
 
 def epoch_permutation(seed: int, epoch: int, n: int) -> np.ndarray:
@@ -135,10 +131,10 @@ class Trainer:
         self.keep_epoch_checkpoints = keep_epoch_checkpoints
         self.use_tensorboard, self.show_progress = tensorboard, progress
         if self.batch_size < 1 or self.accumulation_steps < 1:
-            raise HybridPointError(f"batch_size and accumulation_steps must be >= 1, got {self.batch_size}, "
+            raise ConfigError(f"batch_size and accumulation_steps must be >= 1, got {self.batch_size}, "
                                    f"{self.accumulation_steps}")
         if len(train_dataset) == 0:
-            raise HybridPointError("the training dataset is empty")
+            raise ConfigError("the training dataset is empty: nothing to train on")
         self.rank, self.world_size = dist_info()
         self.is_main = self.rank == 0
         if deterministic:
@@ -161,7 +157,9 @@ class Trainer:
             from torch.nn.parallel import DistributedDataParallel as DDP
 
             ids = [self.device.index] if self.device.type == "cuda" else None
-            self.model = DDP(self.module, device_ids=ids, find_unused_parameters=True, broadcast_buffers=False)
+            # in_project is frozen and a backward only happens when every rank has a fine-matching loss, which
+            # reaches every other parameter: no unused parameters, so no extra autograd-graph traversal.
+            self.model = DDP(self.module, device_ids=ids, find_unused_parameters=False)
 
         self.epoch = 0
         self.step_in_epoch = 0
@@ -170,7 +168,6 @@ class Trainer:
         self.permutation: np.ndarray | None = None
         self._perm_epoch = -1
         self._micro = 0  # iterations accumulated in the current optimiser window
-        self._window_ok = True
         self._checkpoint_due = False
         self._writer = None
 
@@ -329,13 +326,11 @@ class Trainer:
         if reason is not None:
             self._bad_step(record, reason, epoch, it)
         if closes_window:
-            if self._window_ok:
-                self._optimizer_step()
-                if record.get("skipped") is None and not self._window_ok:
-                    self._bad_step(record, "non-finite gradient", epoch, it)
-            else:
+            if reason is not None:  # under DDP the window's gradients were never all-reduced: discard them
                 self.optimizer.zero_grad(set_to_none=True)
-            self._micro, self._window_ok = 0, True
+            elif not self._optimizer_step():
+                self._bad_step(record, "non-finite gradient", epoch, it)
+            self._micro = 0
         if record.get("skipped") is None:
             self.bad_streak = 0
         record["seconds"] = time.perf_counter() - start
@@ -344,7 +339,6 @@ class Trainer:
     def _bad_step(self, record: dict, reason: str, epoch: int, it: int) -> None:
         record["skipped"] = reason
         record.update({k: None for k in LOSS_KEYS})
-        self._window_ok = False
         if reason.startswith("non-finite"):
             self.bad_streak += 1
             log.warning("epoch %d step %d: %s; step skipped (%d in a row)", epoch, it, reason, self.bad_streak)
@@ -355,14 +349,14 @@ class Trainer:
         else:
             log.warning("epoch %d step %d: %s; step skipped", epoch, it, reason)
 
-    def _optimizer_step(self) -> None:
+    def _optimizer_step(self) -> bool:
+        """Apply the accumulated gradients; False (and no update) when any of them is NaN/Inf."""
         grads = [p.grad for p in self.module.parameters() if p.grad is not None]
-        if grads and not bool(torch.stack([torch.isfinite(g).all() for g in grads]).all()):
-            self.optimizer.zero_grad(set_to_none=True)
-            self._window_ok = False
-            return
-        self.optimizer.step()
+        finite = not grads or bool(torch.stack([torch.isfinite(g).all() for g in grads]).all())
+        if finite:
+            self.optimizer.step()
         self.optimizer.zero_grad(set_to_none=True)
+        return finite
 
     # ------------------------------------------------------------------------------------- validation
 
@@ -503,7 +497,7 @@ class Trainer:
         torch.set_rng_state(rng["torch"])
         if "cuda" in rng and self.device.type == "cuda":
             torch.cuda.set_rng_state(rng["cuda"], self.device)
-        self._micro, self._window_ok = 0, True
+        self._micro = 0
         if self.is_main:
             self._truncate_history()
         log.info("resumed from %s at epoch %d, step %d (global step %d)", folder, self.epoch, self.step_in_epoch,
