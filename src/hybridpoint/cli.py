@@ -299,6 +299,50 @@ def evaluate_logs(
 
 
 @app.command()
+def train(
+    dataset: str = typer.Option(..., "--dataset", "-d", help="3dmatch, kitti, csv, synthetic-indoor or "
+                                "synthetic-outdoor."),
+    root: Path = typer.Option(..., "--root", help="Dataset root (3dmatch: with data/ and metadata/; kitti: with "
+                              "downsampled/), the pairs CSV, or the synthetic cache folder."),
+    output: Path = typer.Option(..., "--output", "-o", help="Run folder: checkpoints, history.jsonl, TensorBoard."),
+    config: Optional[str] = ConfigOpt,
+    train_metadata: str = typer.Option("train", help="Training pair pickle or split name."),
+    val_metadata: Optional[str] = typer.Option(None, help="Validation pair pickle or split name."),
+    epochs: Optional[int] = typer.Option(None, help="Epochs (default: the preset's, 40 / 160)."),
+    batch_size: Optional[int] = typer.Option(None, help="Pairs per step (the reference: 1)."),
+    accumulation_steps: Optional[int] = typer.Option(None, help="Gradient accumulation steps."),
+    workers: int = typer.Option(2, help="DataLoader worker processes (the pyramid and sampler run there)."),
+    checkpoint_every: Optional[int] = typer.Option(None, help="Also checkpoint every N steps."),
+    max_steps: Optional[int] = typer.Option(None, help="Stop (with a checkpoint) after N steps."),
+    num_pairs: int = typer.Option(2000, help="synthetic-*: number of training pairs."),
+    resume: bool = typer.Option(False, "--resume", help="Continue exactly from the last checkpoint."),
+    deterministic: bool = typer.Option(False, "--deterministic", help="Deterministic algorithms (bitwise resume)."),
+    seed: Optional[int] = typer.Option(None, help="Seed (default: the preset's)."),
+    device: Optional[str] = DeviceOpt,
+) -> None:
+    """Train a model (Adam, StepLR, the paper's losses), resumable; several GPUs/processes with torchrun.
+
+    Example: hybridpoint train -d 3dmatch --root data/3DMatch -o runs/3dmatch --val-metadata val
+    Several GPUs: torchrun --nproc_per_node 2 -m hybridpoint.training.distributed --dataset 3dmatch --root ... --out ...
+    """
+    from .training.distributed import DATASETS
+    from .training.distributed import main as train_main
+
+    if dataset not in DATASETS:
+        _fail(f"unknown dataset '{dataset}' (choose from: {', '.join(DATASETS)})")
+    argv = ["--dataset", dataset, "--root", str(root), "--out", str(output), "--train-metadata", train_metadata,
+            "--workers", str(workers), "--num-pairs", str(num_pairs)]
+    for flag, value in (("--config", config), ("--val-metadata", val_metadata), ("--epochs", epochs),
+                        ("--batch-size", batch_size), ("--accumulation-steps", accumulation_steps),
+                        ("--checkpoint-every", checkpoint_every), ("--max-steps", max_steps), ("--seed", seed),
+                        ("--device", device)):
+        if value is not None:
+            argv += [flag, str(value)]
+    argv += ["--resume"] * resume + ["--deterministic"] * deterministic
+    train_main(argv)
+
+
+@app.command()
 def info(as_json: bool = typer.Option(False, "--json", help="Print JSON.")) -> None:
     """Version, device, shipped models and presets."""
     import torch

@@ -279,6 +279,13 @@ def _presets() -> dict[str, Config]:
             presets[f"{dataset}-sm-{branches}"] = _ablation(
                 base, f"{dataset}-sm-{branches}", coarse={"spectral": branches}
             )
+    # The shipped indoor model: the 3DMatch architecture at a quarter of the widths, trainable on a CPU.
+    presets["indoor-small"] = presets["3dmatch"].replace(
+        name="indoor-small",
+        backbone={"init_dim": 16, "output_dim": 64, "group_norm": 8},
+        transformer={"input_dim": 256, "hidden_dim": 64, "output_dim": 64},
+        train={"learning_rate": 5e-4},
+    )
     return presets
 
 

@@ -281,6 +281,43 @@ class ThreeDMatchDataset(PairDataset):
         return self._sample(ref, src, T, meta)
 
 
+class SyntheticDataset(PairDataset):
+    """Pairs from :class:`hybridpoint.data.synthetic.SyntheticPairDataset` with the training augmentation of
+    the matching real dataset (indoor: 3DMatch's, outdoor: KITTI's). Used to train the shipped models.
+
+    Args:
+        kind: ``indoor`` or ``outdoor``.
+        num_pairs, seed, overlap_range, cache_dir: passed to the generator (cached ``.npz`` pairs are reused).
+        config, augment, point_limit: as :class:`ThreeDMatchDataset`.
+    """
+
+    def __init__(self, kind: str = "indoor", num_pairs: int = 1000, seed: int = 0,
+                 overlap_range: tuple[float, float] = (0.3, 1.0), cache_dir: str | Path | None = None,
+                 config: Config | str | None = None, augment: bool = False, point_limit: Any = _UNSET,
+                 min_points: int = MIN_POINTS, skip_bad: bool = True):
+        from .synthetic import SyntheticPairDataset
+
+        default = "kitti" if kind == "outdoor" else "3dmatch"
+        _setup(self, config if config is not None else default, augment, point_limit, seed, min_points, skip_bad)
+        self.kind = kind
+        self.source = SyntheticPairDataset(kind, num_pairs, seed, overlap_range, cache_dir)
+
+    def __len__(self) -> int:
+        return len(self.source)
+
+    def load(self, index: int, rng: np.random.Generator) -> dict[str, Any]:
+        pair = self.source[index]
+        ref = validate_points(pair["ref_points"], name=f"synthetic ref {index}", min_points=self.min_points)
+        src = validate_points(pair["src_points"], name=f"synthetic src {index}", min_points=self.min_points)
+        T = np.asarray(pair["transform"], dtype=np.float64)
+        if self.augment:
+            ref, src = random_subset(ref, self.point_limit, rng), random_subset(src, self.point_limit, rng)
+            augment = augment_kitti if self.kind == "outdoor" else augment_rigid
+            ref, src, T = augment(ref, src, T, rng, self.config.train)
+        meta = {"dataset": f"synthetic-{self.kind}", "index": index, "overlap": float(pair["overlap"])}
+        return self._sample(ref, src, T, meta)
+
+
 class KittiDataset(PairDataset):
     """KITTI odometry pairs in GeoTransformer's format (``pcd0`` = ref, ``pcd1`` = src, paths relative to root).
 

@@ -18,6 +18,7 @@ import argparse
 import os
 import socket
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Callable, Sequence
 
 import numpy as np
@@ -141,12 +142,17 @@ def spawn(fn: Callable[..., Any], world_size: int, *args: Any, backend: str = "g
     mp.spawn(_spawned, args=(fn, world_size, free_port(), backend, args), nprocs=world_size, join=True)
 
 
+DATASETS = ("3dmatch", "kitti", "csv", "synthetic-indoor", "synthetic-outdoor")
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     """torchrun entry point: train on a 3DMatch / KITTI / pairs-CSV dataset (see ``--help``)."""
     parser = argparse.ArgumentParser(prog="python -m hybridpoint.training.distributed",
                                      description="Data-parallel HybridPoint training (launch with torchrun).")
-    parser.add_argument("--dataset", choices=("3dmatch", "kitti", "csv"), required=True)
-    parser.add_argument("--root", required=True, help="dataset root, or the pairs CSV for --dataset csv")
+    parser.add_argument("--dataset", choices=DATASETS, required=True)
+    parser.add_argument("--root", required=True, help="dataset root, the pairs CSV for --dataset csv, or the "
+                        "cache folder of the synthetic-* datasets")
+    parser.add_argument("--num-pairs", type=int, default=2000, help="synthetic-*: training pairs")
     parser.add_argument("--train-metadata", default="train", help="pair pickle or split name")
     parser.add_argument("--val-metadata", default=None, help="pair pickle or split name (default: none)")
     parser.add_argument("--config", default=None, help="preset or config.json (default: the dataset's preset)")
@@ -160,29 +166,41 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--deterministic", action="store_true")
     parser.add_argument("--seed", type=int, default=None)
     parser.add_argument("--device", default=None, help="cpu to force gloo on a CUDA machine")
+    parser.add_argument("--max-steps", type=int, default=None, help="stop (with a checkpoint) after N steps")
+    parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads per process")
     args = parser.parse_args(argv)
 
     from ..config import get_config
-    from ..data.datasets import KittiDataset, PairsCSVDataset, ThreeDMatchDataset
+    from ..data.datasets import KittiDataset, PairsCSVDataset, SyntheticDataset, ThreeDMatchDataset
     from ..model.checkpoint import create_model
     from .trainer import Trainer
 
     ctx = setup(device=args.device)
     try:
-        cfg = get_config(args.config or ("kitti" if args.dataset == "kitti" else "3dmatch"))
+        if args.threads:
+            torch.set_num_threads(args.threads)
+        outdoor = args.dataset in ("kitti", "synthetic-outdoor")
+        cfg = get_config(args.config or ("kitti" if outdoor else "3dmatch"))
         if args.dataset == "3dmatch":
             train = ThreeDMatchDataset(args.root, args.train_metadata, "train", cfg, augment=True)
             val = ThreeDMatchDataset(args.root, args.val_metadata, "val", cfg) if args.val_metadata else None
         elif args.dataset == "kitti":
             train = KittiDataset(args.root, args.train_metadata, cfg, augment=True)
             val = KittiDataset(args.root, args.val_metadata, cfg) if args.val_metadata else None
-        else:
+        elif args.dataset == "csv":
             train, val = PairsCSVDataset(args.root, cfg, augment=True), None
+        else:
+            kind = args.dataset.split("-")[1]
+            root = Path(args.root)
+            train = SyntheticDataset(kind, args.num_pairs, seed=1000, overlap_range=(0.25, 1.0),
+                                     cache_dir=root / f"{kind}_train", config=cfg, augment=True)
+            val = SyntheticDataset(kind, max(8, args.num_pairs // 50), seed=9000, overlap_range=(0.3, 1.0),
+                                   cache_dir=root / f"{kind}_val", config=cfg)
         seed = cfg.train.seed if args.seed is None else args.seed
         trainer = Trainer(cfg, create_model(cfg, seed), train, val, out_dir=args.out, device=ctx.device,
                           batch_size=args.batch_size, accumulation_steps=args.accumulation_steps, seed=seed,
                           deterministic=args.deterministic, checkpoint_every_steps=args.checkpoint_every,
-                          num_workers=args.workers, max_epochs=args.epochs)
+                          num_workers=args.workers, max_epochs=args.epochs, max_steps=args.max_steps)
         trainer.fit(resume=args.resume)
     finally:
         cleanup()
