@@ -13,6 +13,8 @@ import numpy as np
 import torch
 import torch.nn as nn
 
+from .ops import gather_rows
+
 _PAD_COORD = 1e6  # padded neighbours sit far away and get zero influence
 _CHUNK = 8192  # query rows per step: bounds the (rows, H, K) influence tensor
 
@@ -131,14 +133,14 @@ class KPConv(nn.Module):
         outputs = []
         for start in range(0, neighbor_indices.shape[0], _CHUNK):
             idx = neighbor_indices[start:start + _CHUNK]
-            rel = padded_points[idx] - q_points[start:start + _CHUNK].unsqueeze(1)  # (m, H, 3)
-            # |x - k|² = |x|² - 2x·k + |k|²: a third of the memory traffic of the difference form. Its float32
+            rel = gather_rows(padded_points, idx) - q_points[start:start + _CHUNK].unsqueeze(1)  # (m, H, 3)
+            # |x - k|² = |x|² - 2x·k + |k|², built directly in the (m, K, H) layout the bmm wants. Its float32
             # round-off (~5e-10 m²) only matters for a neighbour within ~1e-4 m of a kernel point other than the
             # centre (the centre point and the query itself are exact), which changes one weight by < 5e-4.
-            sq_dist = torch.addmm(kernel_sq, rel.reshape(-1, 3), kernel.T, alpha=-2.0).reshape(*rel.shape[:2], -1)
-            sq_dist = (sq_dist + rel.pow(2).sum(-1, keepdim=True)).clamp_(min=0.0)
-            influence = torch.clamp_(1.0 - torch.sqrt_(sq_dist) / self.sigma, min=0.0)
-            weighted = torch.bmm(influence.transpose(1, 2), padded_feats[idx])  # (m, K, C)
+            sq = torch.matmul(kernel, rel.transpose(1, 2)).mul_(-2.0)  # (m, K, H)
+            sq.add_(rel.pow(2).sum(-1).unsqueeze(1)).add_(kernel_sq.unsqueeze(1))
+            influence = sq.clamp_(min=0.0).sqrt_().mul_(-1.0 / self.sigma).add_(1.0).clamp_(min=0.0)
+            weighted = torch.bmm(influence, gather_rows(padded_feats, idx))  # (m, K, C)
             out = weighted.reshape(weighted.shape[0], -1) @ weights  # (m, C_out)
             neighbor_num = feat_positive[idx].sum(-1).clamp(min=1)
             outputs.append(out / neighbor_num.unsqueeze(1))
@@ -228,10 +230,10 @@ class ResidualBlock(nn.Module):
 def maxpool(x: torch.Tensor, neighbor_indices: torch.Tensor) -> torch.Tensor:
     """Max over each neighbour row; the zero padding row takes part (reference quirk). (N, C) -> (M, C)."""
     padded = torch.cat([x, x.new_zeros((1, x.shape[1]))], 0)
-    return padded[neighbor_indices].max(1)[0]
+    return gather_rows(padded, neighbor_indices).amax(1)
 
 
 def nearest_upsample(x: torch.Tensor, upsample_indices: torch.Tensor) -> torch.Tensor:
     """Features of the nearest coarse point (column 0); zero where none is within range. (N, C) -> (M, C)."""
     padded = torch.cat([x, x.new_zeros((1, x.shape[1]))], 0)
-    return padded[upsample_indices[:, 0]]
+    return torch.index_select(padded, 0, upsample_indices[:, 0])

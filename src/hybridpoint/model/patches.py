@@ -10,6 +10,7 @@ from __future__ import annotations
 import torch
 
 from ..errors import PointCloudError
+from .ops import gather_rows
 
 # Above this many (nodes x points) distance entries, the partition is computed in chunks (about 200 MB of
 # float32 per chunk). Small problems take the single-matrix path, which is the reference's computation.
@@ -113,7 +114,7 @@ def point_to_node_partition(
 def gather_patch_points(points: torch.Tensor, knn_indices: torch.Tensor) -> torch.Tensor:
     """Patch coordinates (M, K, 3) of ``knn_indices (M, K)`` into ``points (N, 3)``; index N gives (0, 0, 0)."""
     padded = torch.cat([points, torch.zeros_like(points[:1])], dim=0)
-    return padded[knn_indices]
+    return gather_rows(padded, knn_indices)
 
 
 @torch.no_grad()
