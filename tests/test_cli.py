@@ -64,6 +64,15 @@ def test_info_json():
     assert set(data["models"]) == {"indoor", "outdoor"}
 
 
+def test_register_writes_a_log_trajectory(files, tmp_path):
+    from hybridpoint.evaluation.logs import read_log
+
+    run("register", files / "src.ply", files / "ref.ply", "--weights", files / "tiny.safetensors", "-o",
+        tmp_path / "T.log")
+    (entry,) = read_log(tmp_path / "T.log")
+    assert (entry.i, entry.j, entry.n) == (0, 1, 2) and entry.transform.shape == (4, 4)
+
+
 def test_register_writes_transform_and_json(files, tmp_path):
     out = tmp_path / "T.json"
     proc = run("register", files / "src.ply", files / "ref.ply", "--weights", files / "tiny.safetensors", "-o", out,
@@ -132,9 +141,15 @@ def test_register_many_resumes(files, tmp_path):
     lines = out.read_text().splitlines()
     assert len(lines) == 2 and "error" in json.loads(lines[1])
     assert "1 errors" in proc.stderr
-    proc = run("register-many", csv, "-o", out, "--weights", files / "tiny.safetensors", check_code=0)
+    proc = run("register-many", csv, "-o", out, "--weights", files / "tiny.safetensors", "--log", tmp_path / "all.log",
+               check_code=0)
     assert len(out.read_text().splitlines()) == 2  # nothing redone
     assert "2 already done" in proc.stderr
+    from hybridpoint.evaluation.logs import read_log
+
+    (entry,) = read_log(tmp_path / "all.log")  # the failed pair has no transform
+    assert (entry.i, entry.j, entry.n) == (0, 1, 3)
+    np.testing.assert_allclose(entry.transform, json.loads(lines[0])["transform"], atol=1e-7)
 
 
 def test_visualize_with_transform(files, tmp_path):

@@ -50,6 +50,11 @@ def _model(weights, config, model_name, device):
 def _write_transform(path: Path, result) -> None:
     from .data.io import write_transform
 
+    if path.suffix == ".log":  # a one-pair 3DMatch-style trajectory: fragment 1 (src) into fragment 0 (ref)
+        from .evaluation.logs import LogEntry, write_log
+
+        write_log(path, [LogEntry(0, 1, 2, result.transform)])
+        return
     extra = {k: v for k, v in result.to_dict().items() if k not in ("transform", "convention")}
     write_transform(path, result.transform, extra=extra if path.suffix == ".json" else None)
 
@@ -63,7 +68,8 @@ def register(
     model: Optional[str] = ModelOpt,
     device: Optional[str] = DeviceOpt,
     scale: float = ScaleOpt,
-    output: Optional[Path] = typer.Option(None, "--output", "-o", help="Write the 4x4 transform (.txt, .npy, .json)."),
+    output: Optional[Path] = typer.Option(None, "--output", "-o", help="Write the 4x4 transform (.txt, .npy, .json, "
+                                          "or a 3DMatch-style .log)."),
     picture: Optional[Path] = typer.Option(None, "--picture", help="Write a before/after PNG."),
     estimator: str = typer.Option("lgr", help="lgr (default) or ransac over the same correspondences."),
     as_json: bool = typer.Option(False, "--json", help="Print a JSON result instead of the matrix."),
@@ -127,6 +133,8 @@ def _read_pairs(pairs: Path) -> list[dict]:
 def register_many(
     pairs: Path = typer.Argument(..., help="CSV with columns ref,src (relative to the CSV) or a folder of scans."),
     output: Path = typer.Option(..., "--output", "-o", help="JSON-lines results; existing lines are kept (resume)."),
+    log: Optional[Path] = typer.Option(None, "--log", help="Also write all transforms as a 3DMatch-style .log "
+                                       "(files numbered in order of first appearance)."),
     weights: Optional[Path] = WeightsOpt,
     config: Optional[str] = ConfigOpt,
     model: Optional[str] = ModelOpt,
@@ -168,7 +176,24 @@ def register_many(
             out.write(line + "\n")
             out.flush()
             typer.echo(line)
+    if log is not None:
+        _write_pairs_log(log, output)
     typer.echo(f"{ok} registered, {failed} failed, {errors} errors, {len(done)} already done (skipped)", err=True)
+
+
+def _write_pairs_log(path: Path, results: Path) -> None:
+    import numpy as np
+
+    from .evaluation.logs import LogEntry, write_log
+
+    records = [json.loads(line) for line in results.read_text().splitlines() if line.strip()]
+    ids: dict[str, int] = {}
+    for rec in records:
+        for key in ("ref", "src"):
+            ids.setdefault(rec[key], len(ids))
+    entries = [LogEntry(ids[r["ref"]], ids[r["src"]], len(ids), np.array(r["transform"]))
+               for r in records if "transform" in r]
+    write_log(path, entries)
 
 
 @app.command()
