@@ -34,6 +34,10 @@ class HybridPoint(nn.Module):
         self.backbone = KPConvFPN(cfg.backbone, cfg.pyramid)
         self.transformer = GeometricTransformer(cfg.transformer)
         self.optimal_transport = LearnableLogOptimalTransport(cfg.fine.num_sinkhorn_iterations)
+        if cfg.fine.separate_cost_matrices:
+            # The paper's M^sap / M^nsap (not in the reference code): one feature head per node class.
+            d = cfg.backbone.output_dim
+            self.fine_heads = nn.ModuleDict({"salient": nn.Linear(d, d), "nonsalient": nn.Linear(d, d)})
 
     def forward(self, batch: dict, transforms: list[torch.Tensor] | None = None,
                 timings: dict | None = None, rng: np.random.Generator | None = None) -> list[dict]:
@@ -143,6 +147,10 @@ class HybridPoint(nn.Module):
             out["ref_node_corr_knn_masks"], out["src_node_corr_knn_masks"] = ref_corr_masks, src_corr_masks
             ref_patch_feats = gather_patch_points(out["ref_feats_f"], ref_corr_knn_idx)
             src_patch_feats = gather_patch_points(out["src_feats_f"], src_corr_knn_idx)
+            if cfg.fine.separate_cost_matrices:
+                salient = (patch_ref < out["ref_length_iss"]) & (patch_src < out["src_length_iss"])
+                ref_patch_feats = self._class_features(ref_patch_feats, salient)
+                src_patch_feats = self._class_features(src_patch_feats, salient)
             scores = torch.einsum("bnd,bmd->bnm", ref_patch_feats, src_patch_feats)
             scores = scores / ref_patch_feats.shape[-1] ** 0.5
             out["sinkhorn_input_scores"] = scores
@@ -160,6 +168,12 @@ class HybridPoint(nn.Module):
         if lgr.debug.get("failed"):
             out["failed"] = "no dense correspondence"
         return out
+
+    def _class_features(self, feats: torch.Tensor, salient: torch.Tensor) -> torch.Tensor:
+        """(P, K, C) patch features through the salient head where ``salient`` (P,) holds, else the other one."""
+        sal = self.fine_heads["salient"](feats)
+        non = self.fine_heads["nonsalient"](feats)
+        return torch.where(salient[:, None, None], sal, non)
 
     @staticmethod
     def _empty_fine(out: dict) -> dict:
