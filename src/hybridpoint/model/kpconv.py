@@ -134,13 +134,13 @@ class KPConv(nn.Module):
         for start in range(0, neighbor_indices.shape[0], _CHUNK):
             idx = neighbor_indices[start:start + _CHUNK]
             rel = gather_rows(padded_points, idx) - q_points[start:start + _CHUNK].unsqueeze(1)  # (m, H, 3)
-            # |x - k|² = |x|² - 2x·k + |k|², built directly in the (m, K, H) layout the bmm wants. Its float32
-            # round-off (~5e-10 m²) only matters for a neighbour within ~1e-4 m of a kernel point other than the
-            # centre (the centre point and the query itself are exact), which changes one weight by < 5e-4.
-            sq = torch.matmul(kernel, rel.transpose(1, 2)).mul_(-2.0)  # (m, K, H)
-            sq.add_(rel.pow(2).sum(-1).unsqueeze(1)).add_(kernel_sq.unsqueeze(1))
+            # |x - k|² = |x|² - 2x·k + |k|² as one GEMM. Its float32 round-off (~5e-10 m²) only matters for a
+            # neighbour within ~1e-4 m of a kernel point other than the centre (the centre point and the query
+            # itself are exact), which changes one weight by < 5e-4.
+            sq = torch.addmm(kernel_sq, rel.reshape(-1, 3), kernel.T, alpha=-2.0).reshape(*rel.shape[:2], -1)
+            sq.add_(rel.pow(2).sum(-1, keepdim=True))  # (m, H, K)
             influence = sq.clamp_(min=0.0).sqrt_().mul_(-1.0 / self.sigma).add_(1.0).clamp_(min=0.0)
-            weighted = torch.bmm(influence, gather_rows(padded_feats, idx))  # (m, K, C)
+            weighted = torch.einsum("mhk,mhc->mkc", influence, gather_rows(padded_feats, idx))  # (m, K, C)
             out = weighted.reshape(weighted.shape[0], -1) @ weights  # (m, C_out)
             neighbor_num = feat_positive[idx].sum(-1).clamp(min=1)
             outputs.append(out / neighbor_num.unsqueeze(1))
