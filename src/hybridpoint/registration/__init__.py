@@ -1,1 +1,1 @@
-"""registration"""
+"""Transform estimation and its metrics: local-to-global registration (LGR), weighted Procrustes, RANSAC."""

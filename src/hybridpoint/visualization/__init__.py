@@ -1,1 +1,1 @@
-"""visualization"""
+"""Pictures of registrations: PNG plots (no display needed), a self-contained HTML view, an Open3D viewer."""
