@@ -1,0 +1,181 @@
+"""Our model against Open3D FPFH + RANSAC (and + point-to-plane ICP), in one process, on the same real pairs.
+
+Lists: 3DMatch / 3DLoMatch (shared/data/3dmatch_mini, RR: mean src displacement under inv(T_gt) T_est < 0.2 m,
+as the data README's FPFH figures) and KITTI (shared/data/kitti_scans, frame 0 vs 2-5 against the ICP pseudo
+ground truth, RR: RRE < 5° and RTE < 2 m; a smoke test, not an accuracy claim).
+Per method and list: RR, mean RRE / RTE over the successful pairs, IR / FMR (IR ≥ 5 %) where the method has
+correspondences (ours: the dense correspondences; FPFH: the nearest-neighbour feature matches RANSAC samples
+from, mutual filter off) and seconds per pair.
+
+Usage: python benchmarks/compare_baselines.py [--weights W --config C] [--kitti-weights W --kitti-config C]
+           [--lists 3DMatch 3DLoMatch KITTI] [--max-pairs N] [--ransac-iterations 100000]
+Our model defaults to the shipped indoor / outdoor models and is skipped with a note when they are absent.
+The baselines need Open3D: pip install open3d-cpu (and apt-get install libusb-1.0-0).
+"""
+
+from __future__ import annotations
+
+import argparse
+import pickle
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from hybridpoint.data.grid import grid_subsample
+from hybridpoint.data.io import read_points
+from hybridpoint.registration import metrics as M
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+# list -> (FPFH voxel, IR radius of the correspondences, success test on (T_gt, T_est, src points)).
+SETTINGS = {
+    "3DMatch": (0.05, 0.1, lambda T_gt, T, src: M.rmse_src(src, T_gt, T) < 0.2),
+    "3DLoMatch": (0.05, 0.1, lambda T_gt, T, src: M.rmse_src(src, T_gt, T) < 0.2),
+    "KITTI": (0.3, 1.0, lambda T_gt, T, src: M.kitti_success(T_gt, T, 5.0, 2.0)),
+}
+FMR_THRESHOLD = 0.05
+KITTI_INPUT_VOXEL = 0.3  # the KITTI benchmark feeds 0.3 m voxel-downsampled scans to the model
+
+# A method maps (src, ref) (N, 3) float64 to (T_est (4, 4) src -> ref, ref_corr (C, 3), src_corr (C, 3) or None).
+Method = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray | None, np.ndarray | None]]
+
+
+def load_pairs(name: str, max_pairs: int | None) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """(src (N, 3), ref (M, 3), T_gt (4, 4) src -> ref) float64 for the pairs of one list."""
+    pairs = []
+    if name == "KITTI":
+        root = DATA / "kitti_scans"
+        rows = np.loadtxt(root / "pseudo_gt_icp_to_frame0.txt", comments="#")
+        ref = read_points(root / "000000.bin")
+        for row in rows[rows[:, 1] >= 2]:
+            pairs.append((read_points(root / f"{int(row[1]):06d}.bin"), ref, row[2:].reshape(4, 4)))
+    else:
+        root = DATA / "3dmatch_mini"
+        with open(root / "metadata" / f"{name}.pkl", "rb") as f:
+            entries = pickle.load(f)
+        for e in entries[:max_pairs]:
+            T = np.eye(4)
+            T[:3, :3], T[:3, 3] = e["rotation"], e["translation"]
+            pairs.append((read_points(root / "data" / e["pcd1"]), read_points(root / "data" / e["pcd0"]), T))
+    return pairs[:max_pairs]
+
+
+def our_method(weights: str | None, config: str | None, kitti: bool) -> tuple[Method | None, str]:
+    """Our model as a Method, or None and the reason it is skipped."""
+    import hybridpoint
+
+    try:
+        model = hybridpoint.load_model(weights=weights, config=config)
+    except hybridpoint.HybridPointError as exc:
+        return None, str(exc)
+
+    def run(src: np.ndarray, ref: np.ndarray):
+        if kitti:
+            src, ref = (grid_subsample(p.astype(np.float32), np.array([len(p)]), KITTI_INPUT_VOXEL)[0].astype(np.float64)
+                        for p in (src, ref))
+        result = hybridpoint.register(src, ref, model, voxelize=False)
+        return result.transform, result.ref_corr_points, result.src_corr_points
+
+    return run, ""
+
+
+def fpfh_methods(voxel: float, iterations: int) -> dict[str, Method]:
+    """The standard Open3D global-registration pipeline, without and with point-to-plane ICP refinement."""
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    o3d.utility.random.seed(0)
+
+    def prepare(points: np.ndarray):
+        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points)).voxel_down_sample(voxel)
+        pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * voxel, max_nn=30))
+        fpfh = reg.compute_fpfh_feature(pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * voxel, max_nn=100))
+        return pcd, fpfh
+
+    def ransac(src: np.ndarray, ref: np.ndarray, icp: bool = False):
+        (src_pcd, src_f), (ref_pcd, ref_f) = prepare(src), prepare(ref)
+        dist = 1.5 * voxel
+        result = reg.registration_ransac_based_on_feature_matching(
+            src_pcd, ref_pcd, src_f, ref_f, False, dist, reg.TransformationEstimationPointToPoint(False), 3,
+            [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(dist)],
+            reg.RANSACConvergenceCriteria(iterations, 0.999))
+        T = np.asarray(result.transformation).copy()
+        if icp:
+            # On the downsampled clouds (ref normals from above), correspondences within one voxel.
+            T = np.asarray(reg.registration_icp(src_pcd, ref_pcd, voxel, T,
+                                                reg.TransformationEstimationPointToPlane()).transformation).copy()
+        # The candidate matches RANSAC samples from: each src point's nearest ref point in FPFH space.
+        nn = cKDTree(np.asarray(ref_f.data).T).query(np.asarray(src_f.data).T)[1]
+        return T, np.asarray(ref_pcd.points)[nn], np.asarray(src_pcd.points)
+
+    return {"FPFH+RANSAC": ransac, "FPFH+RANSAC+ICP": lambda s, r: ransac(s, r, icp=True)}
+
+
+def evaluate(method: Method, pairs, ir_radius: float, success) -> dict[str, float]:
+    """RR, mean RRE/RTE over successes, mean IR, FMR (NaN without correspondences) and seconds per pair."""
+    ok, rre, rte, ir, secs = [], [], [], [], []
+    for src, ref, T_gt in pairs:
+        t0 = time.perf_counter()
+        T, ref_corr, src_corr = method(src, ref)
+        secs.append(time.perf_counter() - t0)
+        ok.append(bool(success(T_gt, T, src)))
+        if ok[-1]:
+            rre.append(M.relative_rotation_error(T_gt, T))
+            rte.append(M.relative_translation_error(T_gt, T))
+        if ref_corr is not None:
+            ir.append(M.inlier_ratio(ref_corr, src_corr, T_gt, ir_radius))
+    mean = lambda x: float(np.mean(x)) if len(x) else float("nan")  # noqa: E731
+    return {"RR": mean(ok), "RRE": mean(rre), "RTE": mean(rte), "IR": mean(ir),
+            "FMR": mean(np.asarray(ir) >= FMR_THRESHOLD) if ir else float("nan"), "s/pair": mean(secs), "n": len(pairs)}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--weights", default=None, help="indoor weights (default: the shipped indoor model)")
+    p.add_argument("--config", default=None, help="indoor config: preset name or config.json")
+    p.add_argument("--kitti-weights", default=None, help="outdoor weights (default: the shipped outdoor model)")
+    p.add_argument("--kitti-config", default="kitti", help="outdoor config: preset name or config.json")
+    p.add_argument("--lists", nargs="+", default=["3DMatch", "3DLoMatch", "KITTI"], choices=list(SETTINGS))
+    p.add_argument("--max-pairs", type=int, default=None)
+    p.add_argument("--ransac-iterations", type=int, default=100000)
+    args = p.parse_args()
+
+    try:
+        import open3d  # noqa: F401
+        have_o3d = True
+    except ImportError:
+        have_o3d = False
+        print("note: Open3D is missing, FPFH baselines skipped: pip install open3d-cpu (plus apt-get install libusb-1.0-0)")
+    models: dict[bool, Method | None] = {}
+    rows = []
+    for name in args.lists:
+        voxel, ir_radius, success = SETTINGS[name]
+        kitti = name == "KITTI"
+        pairs = load_pairs(name, args.max_pairs)
+        if kitti not in models:
+            w, c = (args.kitti_weights, args.kitti_config) if kitti else (args.weights, args.config)
+            models[kitti], why = our_method(w, c, kitti)
+            if models[kitti] is None:
+                print(f"note: our model skipped for {'KITTI' if kitti else '3DMatch/3DLoMatch'}: {why}")
+        methods = {"ours": models[kitti]} if models[kitti] is not None else {}
+        if have_o3d:
+            methods.update(fpfh_methods(voxel, args.ransac_iterations))
+        for label, method in methods.items():
+            rows.append((name, label, evaluate(method, pairs, ir_radius, success)))
+            print(f"  done {name} {label}", flush=True)
+
+    cols = ["n", "RR", "RRE", "RTE", "IR", "FMR", "s/pair"]
+    print(f"\n{'list':<10}{'method':<17}" + "".join(f"{c:>9}" for c in cols))
+    for name, label, r in rows:
+        fmt = lambda v, spec, unit: f"{'-':>9}" if np.isnan(v) else f"{v:>8{spec}}{unit}"  # noqa: E731
+        cells = [f"{r['n']:>9d}", fmt(100 * r["RR"], ".1f", "%"), fmt(r["RRE"], ".2f", "°"), fmt(r["RTE"], ".3f", "m"),
+                 fmt(100 * r["IR"], ".1f", "%"), fmt(100 * r["FMR"], ".1f", "%"), f"{r['s/pair']:>9.2f}"]
+        print(f"{name:<10}{label:<17}" + "".join(cells))
+    print("RRE/RTE: mean over successful pairs; IR at 0.1 m (KITTI 1.0 m), FMR: IR ≥ 5 %; FPFH IR/FMR: the NN "
+          "feature matches RANSAC samples from (same for +ICP); KITTI GT is ICP pseudo GT.")
+
+
+if __name__ == "__main__":
+    main()
