@@ -204,18 +204,14 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
         warnings.warn("the model has no neighbour limits: calibrating them on this pair; pass neighbor_limits "
                       "(or a config that sets pyramid.neighbor_limits) to match a reference run", stacklevel=2)
         neighbor_limits = calibrate_neighbor_limits([[ref_pts, src_pts]], cfg)
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        # upsampling[0] is computed by the reference but never read by the decoder.
-        pyramid = build_pyramid([ref_pts, src_pts], cfg, neighbor_limits=neighbor_limits, full_upsampling=False)
-    for w in caught:
-        warnings.warn(str(w.message), stacklevel=2)
+    # upsampling[0] is computed by the reference but never read by the decoder.
+    pyramid = build_pyramid([ref_pts, src_pts], cfg, neighbor_limits=neighbor_limits, full_upsampling=False)
     batch = pyramid.to_torch(dev)
     timings["preprocess"] = time.perf_counter() - start
     with torch.inference_mode():
         out = model(batch, timings=timings)[0]
-    for key in ("patches",):
-        timings["coarse_matching"] = timings.get("coarse_matching", 0.0) + timings.pop(key, 0.0)
+    # The point-to-node partition feeds the node matching: report it there.
+    timings["coarse_matching"] = timings.get("coarse_matching", 0.0) + timings.pop("patches", 0.0)
 
     np_ = lambda x: x.detach().cpu().numpy().astype(np.float64)  # noqa: E731
     ref_corr, src_corr = np_(out["ref_corr_points"]), np_(out["src_corr_points"])
