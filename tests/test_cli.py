@@ -48,6 +48,11 @@ def files(tmp_path_factory):
     write_points(d / "nan.xyz", nan)
     (d / "garbage.ply").write_bytes(b"ply\nformat nonsense\n")
     (d / "wrong.pth.tar").write_bytes(b"not a checkpoint")
+    (d / "cloud.foo").write_text("1 2 3\n")
+    np.arange(4 * 100 + 1, dtype=np.float32).tofile(d / "truncated.bin")  # not a multiple of 16 bytes
+    inf = ref.copy()
+    inf[7, 1] = np.inf
+    write_points(d / "inf.npy", inf)
     return d
 
 
@@ -91,6 +96,9 @@ def test_register_writes_transform_and_json(files, tmp_path):
     ("nan.xyz", "NaN"),
     ("garbage.ply", "garbage.ply"),
     ("dir", "directory"),
+    ("cloud.foo", "cloud.foo"),
+    ("truncated.bin", "truncated"),
+    ("inf.npy", "Inf"),
 ])
 def test_register_bad_inputs(files, case, needle):
     path = files if case == "dir" else files / case
