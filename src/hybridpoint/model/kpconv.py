@@ -230,7 +230,14 @@ class ResidualBlock(nn.Module):
 def maxpool(x: torch.Tensor, neighbor_indices: torch.Tensor) -> torch.Tensor:
     """Max over each neighbour row; the zero padding row takes part (reference quirk). (N, C) -> (M, C)."""
     padded = torch.cat([x, x.new_zeros((1, x.shape[1]))], 0)
-    return gather_rows(padded, neighbor_indices).amax(1)
+    if torch.is_grad_enabled() and padded.requires_grad:
+        return gather_rows(padded, neighbor_indices).amax(1)
+    # Inference: a running max over the neighbour columns never materialises the (M, H, C) gather (2-3x faster,
+    # same bits).
+    out = torch.index_select(padded, 0, neighbor_indices[:, 0])
+    for h in range(1, neighbor_indices.shape[1]):
+        torch.maximum(out, torch.index_select(padded, 0, neighbor_indices[:, h]), out=out)
+    return out
 
 
 def nearest_upsample(x: torch.Tensor, upsample_indices: torch.Tensor) -> torch.Tensor:
