@@ -9,7 +9,6 @@ import torch
 import hybridpoint
 from hybridpoint.errors import CheckpointError, PointCloudError
 from hybridpoint.model.checkpoint import load_checkpoint
-from hybridpoint.registration.metrics import relative_rotation_error, relative_translation_error
 from tests.conftest import PARITY, require
 from tests.helpers import room_pair, tiny_checkpoint
 

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from .config import Config, get_config
+from .config import Config
 from .data.grid import grid_subsample
 from .data.io import as_points
 from .errors import ConfigError, PointCloudError

@@ -7,6 +7,7 @@ resolution at unit scale); point residuals after an augmentation use atol 1e-4 m
 
 from __future__ import annotations
 
+import importlib.util
 import logging
 import pickle
 from pathlib import Path
@@ -287,7 +288,8 @@ def test_build_kitti_pairs(tmp_path, caplog):
     np.savetxt(poses_txt, poses[:, :3, :].reshape(30, 12))
     with caplog.at_level(logging.WARNING, logger="hybridpoint.data"):
         pkl = build_kitti_pairs(velo, poses_txt, tmp_path / "kitti", voxel=0.3, icp="auto")
-    assert "without the reference's ICP refinement" in caplog.text  # open3d is not installed here
+    if importlib.util.find_spec("open3d") is None:  # without open3d the transforms are raw odometry, said so
+        assert "without the reference's ICP refinement" in caplog.text
     entries = pickle.load(open(pkl, "rb"))
     # FCGF's rule: from frame c, the frame before the first one > 10 m away (11 m): c + 10; then restart at c + 11
     assert [(e["frame1"], e["frame0"]) for e in entries] == [(0, 10), (11, 21)]

@@ -13,18 +13,6 @@ from hybridpoint.errors import ConfigError, PointCloudError
 from tests.conftest import Case
 
 
-def stored(case: Case, stem: str, key: str) -> np.ndarray:
-    """``case.npz(stem)[key]``, following ``__aliases__`` that point to another case's file."""
-    z = case.npz(stem)
-    if key in z.files:
-        return z[key]
-    target = json.loads(str(z["__aliases__"])).get(key, "") if "__aliases__" in z.files else ""
-    if not target.startswith("../"):
-        raise KeyError(key)
-    path, name = target.split(" ")[0].split(":")
-    return np.load((case.root / path).resolve())[name]
-
-
 def is_alias(case: Case, stem: str, key: str) -> bool:
     """The array is stored in another case's file (so it is checked there)."""
     z = case.npz(stem)
@@ -52,11 +40,11 @@ def sorted_rows(a: np.ndarray) -> np.ndarray:
 def test_levels_bitwise_in_reference_order(case):
     """Every grid level of every case, fed the stored previous level: same points, same order, same bits."""
     voxel = case.config["backbone"]["init_voxel_size"]
-    prev, prev_len = stored(case, "preprocess", "points_0"), stored(case, "preprocess", "lengths_0")
+    prev, prev_len = case.get("preprocess", "points_0"), case.get("preprocess", "lengths_0")
     for level in range(1, num_stages(case)):
         points, lengths = grid_subsample(prev, prev_len, voxel * 2**level, order="reference")
-        expected = stored(case, "preprocess", f"grid_points_{level}")
-        np.testing.assert_array_equal(lengths, stored(case, "preprocess", f"grid_lengths_{level}"))
+        expected = case.get("preprocess", f"grid_points_{level}")
+        np.testing.assert_array_equal(lengths, case.get("preprocess", f"grid_lengths_{level}"))
         np.testing.assert_array_equal(bits(points), bits(expected), err_msg=f"level {level}")
         prev, prev_len = expected, lengths
 
@@ -64,11 +52,11 @@ def test_levels_bitwise_in_reference_order(case):
 def test_levels_as_sets_in_sorted_order(case):
     """The default order is different but each cloud's points are bitwise the same set."""
     voxel = case.config["backbone"]["init_voxel_size"]
-    prev, prev_len = stored(case, "preprocess", "points_0"), stored(case, "preprocess", "lengths_0")
+    prev, prev_len = case.get("preprocess", "points_0"), case.get("preprocess", "lengths_0")
     for level in range(1, num_stages(case)):
         points, lengths = grid_subsample(prev, prev_len, voxel * 2**level)
-        expected = stored(case, "preprocess", f"grid_points_{level}")
-        np.testing.assert_array_equal(lengths, stored(case, "preprocess", f"grid_lengths_{level}"))
+        expected = case.get("preprocess", f"grid_points_{level}")
+        np.testing.assert_array_equal(lengths, case.get("preprocess", f"grid_lengths_{level}"))
         cut = np.cumsum(lengths)[:-1]
         for ours, theirs in zip(np.split(points, cut), np.split(expected, cut)):
             np.testing.assert_array_equal(sorted_rows(ours), sorted_rows(theirs))

@@ -13,7 +13,6 @@ import plyfile
 import pytest
 import torch
 
-from hybridpoint.data import io as hio
 from hybridpoint.data.io import (
     POINT_READ_FORMATS,
     as_points,

@@ -13,7 +13,7 @@ import pytest
 from hybridpoint.data import neighbors as nb
 from hybridpoint.data.neighbors import down_up_neighbors, neighbor_sq_distances, radius_neighbors
 from hybridpoint.errors import ConfigError, PointCloudError
-from tests.data.test_grid import is_alias, num_stages, stored
+from tests.data.test_grid import is_alias, num_stages
 
 
 def untruncated(queries, supports, q_len, s_len, radius, limit) -> tuple[int, np.ndarray]:
@@ -57,7 +57,7 @@ def test_every_search_of_every_case(case):
     """Fed the stored points_i; upsampling_0 is stored as every 8th row (``__rows``)."""
     level = {}
     for i in range(num_stages(case)):
-        level[i] = stored(case, "preprocess", f"points_{i}"), stored(case, "preprocess", f"lengths_{i}")
+        level[i] = case.get("preprocess", f"points_{i}"), case.get("preprocess", f"lengths_{i}")
     for name, qi, si, radius, limit, call in searches(case):
         if is_alias(case, "preprocess", name) or is_alias(case, "preprocess", f"{name}__subset"):
             continue  # bitwise the other case's matrix, checked there
@@ -68,16 +68,16 @@ def test_every_search_of_every_case(case):
         assert ties.sum() == call["rows_where_truncation_cuts_a_distance_tie"], name
         assert full_width == call["untruncated_width"], name
         try:
-            theirs, rows = stored(case, "preprocess", name), np.arange(len(q))
+            theirs, rows = case.get("preprocess", name), np.arange(len(q))
         except KeyError:
-            theirs, rows = stored(case, "preprocess", f"{name}__subset"), stored(case, "preprocess", f"{name}__rows")
+            theirs, rows = case.get("preprocess", f"{name}__subset"), case.get("preprocess", f"{name}__rows")
             assert ours.shape[1] == theirs.shape[1]
         check_rows(ours[rows], theirs, q[rows], s, radius, ties[rows])
 
 
 def test_down_up_equals_two_searches(case):
-    fine, f_len = stored(case, "preprocess", "points_1"), stored(case, "preprocess", "lengths_1")
-    coarse, c_len = stored(case, "preprocess", "points_2"), stored(case, "preprocess", "lengths_2")
+    fine, f_len = case.get("preprocess", "points_1"), case.get("preprocess", "lengths_1")
+    coarse, c_len = case.get("preprocess", "points_2"), case.get("preprocess", "lengths_2")
     r = case.config["backbone"]["init_radius"] * 2
     down, up = down_up_neighbors(fine, coarse, f_len, c_len, r, 30, 25)
     np.testing.assert_array_equal(down, radius_neighbors(coarse, fine, c_len, f_len, r, 30))

@@ -11,7 +11,7 @@ from hybridpoint.config import from_reference_config, get_config
 from hybridpoint.data.neighbors import radius_neighbors
 from hybridpoint.data.pyramid import Pyramid, build_pyramid, calibrate_neighbor_limits, center_clouds
 from hybridpoint.errors import ConfigError, PointCloudError
-from tests.data.test_grid import bits, num_stages, sorted_rows, stored
+from tests.data.test_grid import bits, num_stages, sorted_rows
 from tests.data.test_neighbors import searches
 
 
@@ -23,7 +23,7 @@ def stored_nodes_sampler(case):
     last = num_stages(case) - 1
 
     def per_cloud(points: str, lengths: str) -> list[np.ndarray]:
-        return np.split(stored(case, "preprocess", points), np.cumsum(stored(case, "preprocess", lengths))[:-1])
+        return np.split(case.get("preprocess", points), np.cumsum(case.get("preprocess", lengths))[:-1])
 
     nodes = per_cloud(f"points_{last}", f"lengths_{last}")
     grids = per_cloud(f"grid_points_{last}", f"grid_lengths_{last}")
@@ -54,10 +54,10 @@ def test_pyramid_matches_preprocess(case):
     stages = num_stages(case)
     assert pyr.num_stages == stages and pyr.num_clouds == 2
     for i in range(stages):
-        np.testing.assert_array_equal(bits(pyr.points[i]), bits(stored(case, "preprocess", f"points_{i}")))
-        np.testing.assert_array_equal(pyr.lengths[i], stored(case, "preprocess", f"lengths_{i}"))
+        np.testing.assert_array_equal(bits(pyr.points[i]), bits(case.get("preprocess", f"points_{i}")))
+        np.testing.assert_array_equal(pyr.lengths[i], case.get("preprocess", f"lengths_{i}"))
     np.testing.assert_array_equal(bits(np.concatenate(pyr.grid_last)),
-                                  bits(stored(case, "preprocess", f"grid_points_{stages - 1}")))
+                                  bits(case.get("preprocess", f"grid_points_{stages - 1}")))
     assert pyr.num_salient.tolist() == salient
     # The matrices are the searches of the reference's call table (radius, limit, levels) on these points;
     # test_neighbors checks those searches against the stored matrices row by row.
@@ -67,7 +67,7 @@ def test_pyramid_matches_preprocess(case):
         direct = radius_neighbors(pyr.points[qi], pyr.points[si], pyr.lengths[qi], pyr.lengths[si], radius, limit)
         np.testing.assert_array_equal(ours, direct, err_msg=name)
         key = f"{name}__subset" if name == "upsampling_0" else name  # stored as every 8th row
-        assert ours.shape == (call["num_queries"], stored(case, "preprocess", key).shape[1])
+        assert ours.shape == (call["num_queries"], case.get("preprocess", key).shape[1])
 
 
 def test_sorted_grid_order(case):
@@ -80,8 +80,8 @@ def test_sorted_grid_order(case):
     pyr = build_pyramid(inputs(case), config_of(case), node_sampler=sampler)
     tol = 1e-5 if num_stages(case) == 5 else 1e-6
     for i in range(1, num_stages(case) - 1):
-        ours, theirs = pyr.points[i], stored(case, "preprocess", f"points_{i}")
-        np.testing.assert_array_equal(pyr.lengths[i], stored(case, "preprocess", f"lengths_{i}"))
+        ours, theirs = pyr.points[i], case.get("preprocess", f"points_{i}")
+        np.testing.assert_array_equal(pyr.lengths[i], case.get("preprocess", f"lengths_{i}"))
         if i == 1:
             np.testing.assert_array_equal(sorted_rows(ours), sorted_rows(theirs))
         else:
@@ -148,7 +148,7 @@ def test_default_sampler_end_to_end(case):
     pytest.importorskip("hybridpoint.data.hybrid")
     pyr = build_pyramid(inputs(case), config_of(case), grid_order="reference")
     last = num_stages(case) - 1
-    np.testing.assert_array_equal(bits(pyr.points[last]), bits(stored(case, "preprocess", f"points_{last}")))
+    np.testing.assert_array_equal(bits(pyr.points[last]), bits(case.get("preprocess", f"points_{last}")))
     _, salient = stored_nodes_sampler(case)
     assert pyr.num_salient.tolist() == salient
 

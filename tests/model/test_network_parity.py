@@ -101,6 +101,7 @@ def test_transformer(case):
         assert_close(ref_emb[0, :16, :16], case.get("model_eval", "transformer_ref_embedding_sub16"), what="embedding")
         assert_close(src_emb[0, :16, :16], case.get("model_eval", "transformer_src_embedding_sub16"), what="embedding")
         assert_close(ref_in[0], case.get("model_eval", "transformer_in_proj_ref"), what="in_proj")
+        assert_close(src_in[0], case.get("model_eval", "transformer_in_proj_src"), what="in_proj")
         for j, (r, sr) in enumerate(trace[2:]):
             assert_close(r[0], case.get("model_eval", f"transformer_layer{j}_ref"), what=f"layer {j}")
             assert_close(sr[0], case.get("model_eval", f"transformer_layer{j}_src"), what=f"layer {j}")

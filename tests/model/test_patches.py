@@ -8,9 +8,6 @@ constraint here: the geotransformer case has one point whose two nearest nodes t
 
 from __future__ import annotations
 
-import json
-import re
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -26,28 +23,6 @@ from hybridpoint.model.patches import (
     point_to_node_partition,
 )
 from tests.conftest import Case
-
-_ALIAS = re.compile(r"^(?P<file>[\w./]+)\.npz:(?P<key>\w+)")
-_SEE = re.compile(r"see (?P<file>[\w./]+)\.npz __aliases__ for (?P<key>\w+)")
-
-
-def resolve(root: Path, stem: str, key: str) -> np.ndarray:
-    """``key`` of ``root/stem.npz``, following ``__aliases__`` of the forms ``file.npz:key (...)``,
-    ``../case/file.npz:key (...)`` and ``... see file.npz __aliases__ for key``. Descriptive aliases (subsets,
-    concatenations) raise KeyError with the alias text."""
-    z = np.load(root / f"{stem}.npz", allow_pickle=False)
-    if key in z.files:
-        return z[key]
-    aliases = json.loads(str(z["__aliases__"])) if "__aliases__" in z.files else {}
-    if key not in aliases:
-        raise KeyError(f"{stem}.npz has no key or alias '{key}'")
-    text = aliases[key]
-    match = _ALIAS.match(text) or _SEE.search(text)
-    if match is None:
-        raise KeyError(f"{stem}.npz:{key} is not stored: {text}")
-    target = (root / match["file"]).resolve()
-    return resolve(target.parent, target.name, match["key"])
-
 
 def _t(a: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(a))
@@ -65,11 +40,11 @@ def _partition(case: Case, side: str):
 
 def test_resolver_follows_aliases(case: Case) -> None:
     # model_train aliases feats and patches to model_eval, and ref_points to input.npz.
-    train_knn = resolve(case.root, "model_train", "ref_node_knn_indices")
+    train_knn = case.get("model_train", "ref_node_knn_indices")
     np.testing.assert_array_equal(train_knn, case.npz("model_eval")["ref_node_knn_indices"])
-    np.testing.assert_array_equal(resolve(case.root, "model_eval", "ref_points"), case.npz("input")["ref_points"])
-    with pytest.raises(KeyError, match="not stored"):
-        resolve(case.root, "model_train", "sinkhorn_input_scores")
+    np.testing.assert_array_equal(case.get("model_eval", "ref_points"), case.npz("input")["ref_points"])
+    with pytest.raises(KeyError, match="sinkhorn_input_scores"):
+        case.get("model_train", "sinkhorn_input_scores")
 
 
 def test_points_f_and_c_are_pyramid_levels(case: Case) -> None:
@@ -77,8 +52,8 @@ def test_points_f_and_c_are_pyramid_levels(case: Case) -> None:
     ev = case.npz("model_eval")
     levels = int(case.npz("preprocess")["levels"].shape[0])
     for level, name in ((1, "points_f"), (levels - 1, "points_c")):
-        pts = resolve(case.root, "preprocess", f"points_{level}")
-        n_ref = int(resolve(case.root, "preprocess", f"lengths_{level}")[0])
+        pts = case.get("preprocess", f"points_{level}")
+        n_ref = int(case.get("preprocess", f"lengths_{level}")[0])
         np.testing.assert_array_equal(ev[f"ref_{name}"], pts[:n_ref])
         np.testing.assert_array_equal(ev[f"src_{name}"], pts[n_ref:])
 
@@ -118,7 +93,7 @@ def test_node_corr_patches_are_gathered_patches(case: Case, stem: str) -> None:
             np.testing.assert_array_equal(nodes, z[f"{side}_node_corr_indices"])
         else:
             np.testing.assert_array_equal(nodes, z[f"sampled_{side}_node_corr_indices"])
-        knn = resolve(case.root, stem, f"{side}_node_knn_indices")
+        knn = case.get(stem, f"{side}_node_knn_indices")
         points_f = _t(z[f"{side}_points_f"])
         np.testing.assert_array_equal(z[f"{side}_node_corr_knn_indices"], knn[nodes])
         np.testing.assert_array_equal(z[f"{side}_node_corr_knn_masks"], z[f"{side}_node_knn_masks"][nodes])
@@ -134,7 +109,7 @@ def test_gt_node_correspondences(case: Case, stem: str, monkeypatch: pytest.Monk
         monkeypatch.setattr(patches, "_CHUNK_ELEMENTS", 1_000_000)
 
     def get(key: str) -> torch.Tensor:
-        return _t(resolve(case.root, stem, key))
+        return _t(case.get(stem, key))
 
     radius = from_reference_config(case.config).loss.ground_truth_matching_radius
     indices, overlaps = get_node_correspondences(

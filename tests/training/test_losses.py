@@ -21,7 +21,6 @@ from hybridpoint.training.losses import (
     weighted_circle_loss,
 )
 from tests.conftest import Case, require
-from tests.model.test_patches import resolve
 
 _OUTPUT_KEYS = (
     "ref_feats_c", "src_feats_c", "gt_node_corr_indices", "gt_node_corr_overlaps",
@@ -44,7 +43,7 @@ def _units(case: Case):
 
 
 def test_registration_loss_matches_losses_json(case: Case) -> None:
-    output = {key: _t(resolve(case.root, "model_train", key)) for key in _OUTPUT_KEYS}
+    output = {key: _t(case.get("model_train", key)) for key in _OUTPUT_KEYS}
     assert output["matching_scores"].shape[0] == 128  # the sampled GT patches, not the eval predictions
     losses = registration_loss(output, _t(case.npz("input")["transform"]), _loss_cfg(case))
     expected = json.loads((case.root / "losses.json").read_text())
