@@ -76,16 +76,17 @@ class GeometricStructureEmbedding(nn.Module):
         emb = self._project(self.proj_d, d_idx)
         if a_idx.shape[3] == 0:  # a single node has no angle anchor
             return emb
+        inplace = not torch.is_grad_enabled()  # autograd needs the intermediates; inference reuses the buffers
         if self.reduction_a == "max":
             # max_k (x_k + b) = max_k x_k + b exactly, so the bias is added once after the running max.
-            a_emb = None
-            for k in range(a_idx.shape[3]):
+            a_emb = self._project(self.proj_a, a_idx[..., 0], bias=False)
+            for k in range(1, a_idx.shape[3]):
                 x = self._project(self.proj_a, a_idx[..., k], bias=False)
-                a_emb = x if a_emb is None else torch.maximum(a_emb, x)
-            a_emb = a_emb + self.proj_a.bias
+                a_emb = torch.maximum(a_emb, x, out=a_emb) if inplace else torch.maximum(a_emb, x)
+            a_emb = a_emb.add_(self.proj_a.bias) if inplace else a_emb + self.proj_a.bias
         else:
             a_emb = self._project(self.proj_a, a_idx).mean(dim=3)
-        return emb + a_emb
+        return emb.add_(a_emb) if inplace else emb + a_emb
 
     def _project(self, linear: nn.Linear, indices: torch.Tensor, bias: bool = True) -> torch.Tensor:
         """``linear(embedding(indices))`` without building the interleaved sin/cos tensor: the embedding is
