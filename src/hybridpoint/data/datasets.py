@@ -86,14 +86,9 @@ def random_subset(points: np.ndarray, limit: int | None, rng: np.random.Generato
     return points[rng.permutation(len(points))[:limit]]
 
 
-def augment_rigid(ref: np.ndarray, src: np.ndarray, transform: np.ndarray, rng: np.random.Generator,
-                  cfg: TrainConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """GeoTransformer 3DMatch ``_augment_point_cloud``: rotate ONE cloud (ref or src, probability 0.5 each) by
-    a random Euler rotation, then add uniform noise ``(rand - 0.5) * augmentation_noise`` to both.
-
-    Args: ref (N, 3), src (M, 3) float64; transform (4, 4) src → ref. Returns the three updated (float64).
-    """
-    R, t = transform[:3, :3], transform[:3, 3]
+def _rotate_one_cloud(ref: np.ndarray, src: np.ndarray, R: np.ndarray, t: np.ndarray, rng: np.random.Generator,
+                      cfg: TrainConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Rotate ref or src (probability 0.5 each) by a random rotation and keep ``ref = R @ src + t`` true."""
     if cfg.augmentation_rotation > 0:
         aug = random_rotation(rng, cfg.augmentation_rotation)
         if rng.random() > 0.5:
@@ -102,6 +97,18 @@ def augment_rigid(ref: np.ndarray, src: np.ndarray, transform: np.ndarray, rng: 
         else:
             src = src @ aug.T
             R = R @ aug.T
+    return ref, src, R, t
+
+
+def augment_rigid(ref: np.ndarray, src: np.ndarray, transform: np.ndarray, rng: np.random.Generator,
+                  cfg: TrainConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """GeoTransformer 3DMatch ``_augment_point_cloud``: rotate ONE cloud (ref or src, probability 0.5 each) by
+    a random Euler rotation, then add uniform noise ``(rand - 0.5) * augmentation_noise`` to both.
+
+    Args: ref (N, 3), src (M, 3) float64; transform (4, 4) src → ref. Returns the three updated (float64).
+    """
+    R, t = transform[:3, :3], transform[:3, 3]
+    ref, src, R, t = _rotate_one_cloud(ref, src, R, t, rng, cfg)
     ref = ref + (rng.random(ref.shape) - 0.5) * cfg.augmentation_noise
     src = src + (rng.random(src.shape) - 0.5) * cfg.augmentation_noise
     return ref, src, _rigid(R, t)
@@ -117,14 +124,7 @@ def augment_kitti(ref: np.ndarray, src: np.ndarray, transform: np.ndarray, rng: 
     R, t = transform[:3, :3], transform[:3, 3]
     ref = ref + (rng.random(ref.shape) - 0.5) * cfg.augmentation_noise
     src = src + (rng.random(src.shape) - 0.5) * cfg.augmentation_noise
-    if cfg.augmentation_rotation > 0:
-        aug = random_rotation(rng, cfg.augmentation_rotation)
-        if rng.random() > 0.5:
-            ref = ref @ aug.T
-            R, t = aug @ R, aug @ t
-        else:
-            src = src @ aug.T
-            R = R @ aug.T
+    ref, src, R, t = _rotate_one_cloud(ref, src, R, t, rng, cfg)
     scale = cfg.augmentation_min_scale + (cfg.augmentation_max_scale - cfg.augmentation_min_scale) * rng.random()
     ref, src, t = ref * scale, src * scale, t * scale
     ref_shift = rng.uniform(-cfg.augmentation_shift, cfg.augmentation_shift, 3)

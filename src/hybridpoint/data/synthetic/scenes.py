@@ -23,6 +23,8 @@ from typing import Any
 import numpy as np
 from scipy.spatial import cKDTree
 
+from ...registration.procrustes import apply_transform as _apply_transform
+
 _EPS = 1e-6  # hits closer than this along the ray are ignored (rays leaving a surface)
 KINDS = ("box", "cylinder", "ellipsoid", "rect")
 _WIDTH = {"box": 7, "cylinder": 5, "ellipsoid": 7, "rect": 11}
@@ -432,7 +434,7 @@ def overlap_ratio(ref: np.ndarray, src: np.ndarray, transform: np.ndarray, radiu
 
 def apply_transform(points: np.ndarray, transform: np.ndarray) -> np.ndarray:
     """(N, 3) float64 ``R @ p + t`` for (4, 4) ``transform``."""
-    return np.asarray(points, np.float64) @ transform[:3, :3].T + transform[:3, 3]
+    return _apply_transform(np.asarray(points, np.float64), np.asarray(transform, np.float64))
 
 
 def rot_z(yaw: float) -> np.ndarray:
