@@ -7,6 +7,8 @@ Cases (each in its own subprocess, so peak RSS is that case's alone):
          official KITTI architecture (random weights; neighbour limits calibrated on the pair).
 
 Usage: python benchmarks/bench_pipeline.py [--repeats 5] [--threads 2] [--cases demo kitti] [--device cpu]
+       [--allocator tuned|default|both]
+``tuned`` (the default, as the CLI runs): ``hybridpoint.runtime.tune_allocator()`` first; ``both`` prints each.
 Targets (issue 3, 2 threads): demo ≤ 1.5 s median (stretch 1.0 s), ≤ 1 GB; KITTI-size ≤ 6 s, ≤ 2 GB.
 """
 
@@ -25,9 +27,14 @@ SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 STAGES = ["preprocess", "backbone", "transformer", "coarse_matching", "fine_matching", "registration", "total"]
 
 
-def run_case(name: str, repeats: int, threads: int, device: str) -> dict:
+def run_case(name: str, repeats: int, threads: int, device: str, allocator: str = "tuned") -> dict:
     import numpy as np
     import torch
+
+    if allocator == "tuned":
+        from hybridpoint.runtime import tune_allocator
+
+        tune_allocator()
 
     import hybridpoint
     from hybridpoint.data.grid import grid_subsample
@@ -74,23 +81,27 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--cases", nargs="+", default=["demo", "kitti"])
     parser.add_argument("--device", default="cpu")
+    parser.add_argument("--allocator", choices=["tuned", "default", "both"], default="tuned")
     parser.add_argument("--child", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
-        print(json.dumps(run_case(args.child, args.repeats, args.threads, args.device)))
+        print(json.dumps(run_case(args.child, args.repeats, args.threads, args.device, args.allocator)))
         return
-    print(f"{'case':6s} {'points':>15s} " + " ".join(f"{s[:11]:>11s}" for s in STAGES) + "   min   peak MB")
+    allocators = ["tuned", "default"] if args.allocator == "both" else [args.allocator]
+    print(f"{'case':6s} {'alloc':7s} {'points':>15s} " + " ".join(f"{s[:11]:>11s}" for s in STAGES)
+          + "   min   peak MB")
     for name in args.cases:
-        proc = subprocess.run([sys.executable, __file__, "--child", name, "--repeats", str(args.repeats),
-                               "--threads", str(args.threads), "--device", args.device],
-                              capture_output=True, text=True)
-        if proc.returncode != 0:
-            print(f"{name}: failed\n{proc.stderr}", file=sys.stderr)
-            continue
-        r = json.loads(proc.stdout.strip().splitlines()[-1])
-        pts = f"{r['points'][0]}+{r['points'][1]}"
-        print(f"{name:6s} {pts:>15s} " + " ".join(f"{r['median_s'][s]:11.3f}" for s in STAGES)
-              + f" {r['min_total_s']:5.2f} {r['peak_rss_mb']:8.0f}")
+        for alloc in allocators:
+            proc = subprocess.run([sys.executable, __file__, "--child", name, "--repeats", str(args.repeats),
+                                   "--threads", str(args.threads), "--device", args.device, "--allocator", alloc],
+                                  capture_output=True, text=True)
+            if proc.returncode != 0:
+                print(f"{name}: failed\n{proc.stderr}", file=sys.stderr)
+                continue
+            r = json.loads(proc.stdout.strip().splitlines()[-1])
+            pts = f"{r['points'][0]}+{r['points'][1]}"
+            print(f"{name:6s} {alloc:7s} {pts:>15s} " + " ".join(f"{r['median_s'][s]:11.3f}" for s in STAGES)
+                  + f" {r['min_total_s']:5.2f} {r['peak_rss_mb']:8.0f}")
     print(f"(median of {args.repeats} runs after one warm-up, {args.threads} threads, device {args.device}; seconds)")
 
 

@@ -136,7 +136,7 @@ def main() -> None:
     p.add_argument("--weights", default=None, help="indoor weights (default: the shipped indoor model)")
     p.add_argument("--config", default=None, help="indoor config: preset name or config.json")
     p.add_argument("--kitti-weights", default=None, help="outdoor weights (default: the shipped outdoor model)")
-    p.add_argument("--kitti-config", default="kitti", help="outdoor config: preset name or config.json")
+    p.add_argument("--kitti-config", default=None, help="outdoor config: preset name or config.json")
     p.add_argument("--lists", nargs="+", default=["3DMatch", "3DLoMatch", "KITTI"], choices=list(SETTINGS))
     p.add_argument("--max-pairs", type=int, default=None)
     p.add_argument("--ransac-iterations", type=int, default=100000)

@@ -131,7 +131,7 @@ def test_missing_default_weights_are_explained(monkeypatch, tmp_path):
     import hybridpoint.weights as w
 
     monkeypatch.setattr(w, "WEIGHTS_DIR", tmp_path)
-    with pytest.raises(CheckpointError, match="not installed"):
+    with pytest.raises(CheckpointError, match="weights are missing"):
         hybridpoint.load_model()
 
 

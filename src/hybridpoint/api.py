@@ -112,16 +112,19 @@ def load_model(weights: str | Path | None = None, config: str | Path | Config | 
 
     Args:
         weights: an official HybridPoint/GeoTransformer ``.pth.tar`` or one of our ``.safetensors``; None → the
-            shipped default model for ``config`` (``indoor`` for 3DMatch-like presets, ``outdoor`` for KITTI-like).
+            shipped model picked by ``config``: ``indoor`` (default; also for 3DMatch-like presets) or
+            ``outdoor`` (for KITTI-like presets), with its own embedded config.
         config: preset name (``3dmatch``, ``kitti``, ``geotransformer-3dmatch``, ...), a ``config.json`` path, or
-            a Config. None → the checkpoint's own config (or guessed from an official checkpoint's keys).
+            a Config; with ``weights=None`` also ``indoor`` / ``outdoor``. None → the checkpoint's own config (or
+            guessed from an official checkpoint's keys).
         device: ``cpu``, ``cuda``, ``cuda:1``...; default CUDA when available.
     """
     device = torch.device(device) if device is not None else default_device()
     if weights is None:
         from .weights import default_weights_path
 
-        weights = default_weights_path(config)
+        # The shipped models are smaller variants of the presets: the preset only picks which one.
+        weights, config = default_weights_path(config), None
     model = load_checkpoint(weights, config=config)
     return model.to(device).eval()
 

@@ -42,8 +42,8 @@ def _model(weights, config, model_name, device):
     if model_name is not None:
         if model_name not in ("indoor", "outdoor"):
             _fail(f"unknown model '{model_name}' (use indoor or outdoor)")
-        if config is None:
-            config = "3dmatch" if model_name == "indoor" else "kitti"
+        if weights is None:
+            config = model_name
     return load_model(weights=weights, config=config, device=device)
 
 
@@ -394,6 +394,9 @@ def main(argv: list[str] | None = None) -> None:
     """Entry point: the project's typed errors become one-line messages with exit code 2."""
     logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stderr)
     warnings.showwarning = lambda msg, *a, **k: typer.echo(f"hybridpoint: warning: {msg}", err=True)
+    from .runtime import tune_allocator
+
+    tune_allocator()  # a short-lived process: keep freed buffers for reuse (~15 % faster on small machines)
     try:
         app(args=argv)  # standalone: usage errors print a message and exit 2, typer.Exit gives its code
     except HybridPointError as exc:

@@ -279,12 +279,22 @@ def _presets() -> dict[str, Config]:
             presets[f"{dataset}-sm-{branches}"] = _ablation(
                 base, f"{dataset}-sm-{branches}", coarse={"spectral": branches}
             )
-    # The shipped indoor model: the 3DMatch architecture at a quarter of the widths, trainable on a CPU.
+    # The shipped models: the 3DMatch / KITTI architectures at a quarter of the widths, trainable on a CPU.
+    # The reference's learning rate (1e-4); 5e-4 and 1e-3 stall at a coarse loss of 1.0 (features collapse).
     presets["indoor-small"] = presets["3dmatch"].replace(
         name="indoor-small",
         backbone={"init_dim": 16, "output_dim": 64, "group_norm": 8},
         transformer={"input_dim": 256, "hidden_dim": 64, "output_dim": 64},
-        train={"learning_rate": 5e-4},
+        # Euler angles in [0, 90°) instead of [0, 360°): learnable in a CPU budget, still covering 3DMatch's
+        # relative rotations together with the pairs' own (full rotation left the coarse loss flat at 1.0).
+        train={"augmentation_rotation": 4.0},
+    )
+    presets["outdoor-small"] = presets["kitti"].replace(
+        name="outdoor-small",
+        backbone={"init_dim": 16, "output_dim": 64, "group_norm": 8},
+        transformer={"input_dim": 512, "hidden_dim": 32, "output_dim": 64},
+        coarse={"num_targets": 64},
+        fine={"num_points_in_patch": 64},
     )
     return presets
 

@@ -1,4 +1,9 @@
-"""The registry of shipped models (timm-style): name → safetensors file inside the package."""
+"""The registry of shipped models (timm-style): name → safetensors file inside the package.
+
+``indoor`` (3DMatch-like scans, 2.5 cm voxels) and ``outdoor`` (KITTI-like LiDAR, 0.3 m voxels) are the
+``indoor-small`` / ``outdoor-small`` presets trained on the project's synthetic data (see the README's
+"Shipped models"); they are stored as fp16 safetensors with their config embedded and load as float32.
+"""
 
 from __future__ import annotations
 
@@ -25,16 +30,30 @@ def model_name_for(config: str | Path | Config | None) -> str:
 
 
 def default_weights_path(config: str | Path | Config | None = None) -> Path:
-    """Path of the shipped weights for ``config``; a clear error when they are not installed."""
+    """Path of the shipped weights for ``config`` (a model name, preset or config); a clear error when the
+    file is missing."""
     name = model_name_for(config)
     path = WEIGHTS_DIR / MODELS[name]
     if not path.is_file():
         raise CheckpointError(
-            f"the default '{name}' weights are not installed ({path} is missing): no default weights ship in this "
-            "version yet — pass --weights with an official HybridPoint/GeoTransformer checkpoint or one you trained")
+            f"the default '{name}' weights are missing ({path}): reinstall hybridpoint (pip install --force-reinstall "
+            "hybridpoint) or pass --weights with an official HybridPoint/GeoTransformer checkpoint or one you trained")
     return path
 
 
 def available_models() -> dict[str, bool]:
     """Shipped model names and whether their weights are present."""
     return {name: (WEIGHTS_DIR / file).is_file() for name, file in MODELS.items()}
+
+
+def install_weights(checkpoint: str | Path, name: str, half: bool = True, extra: dict | None = None) -> Path:
+    """Copy a trained checkpoint (ours or official) into the package as the shipped model ``name``.
+
+    Stored as fp16 by default (``half``); the embedded config travels along. Returns the written path.
+    """
+    from .model.checkpoint import load_checkpoint, save_checkpoint
+
+    if name not in MODELS:
+        raise CheckpointError(f"unknown shipped model '{name}' (use {' or '.join(MODELS)})")
+    model = load_checkpoint(checkpoint)
+    return save_checkpoint(model, WEIGHTS_DIR / MODELS[name], half=half, extra=extra)

@@ -289,18 +289,19 @@ class SyntheticDataset(PairDataset):
         kind: ``indoor`` or ``outdoor``.
         num_pairs, seed, overlap_range, cache_dir: passed to the generator (cached ``.npz`` pairs are reused).
         config, augment, point_limit: as :class:`ThreeDMatchDataset`.
+        generator: an ``IndoorConfig`` / ``OutdoorConfig`` for the scene generator (default: its defaults).
     """
 
     def __init__(self, kind: str = "indoor", num_pairs: int = 1000, seed: int = 0,
                  overlap_range: tuple[float, float] = (0.3, 1.0), cache_dir: str | Path | None = None,
                  config: Config | str | None = None, augment: bool = False, point_limit: Any = _UNSET,
-                 min_points: int = MIN_POINTS, skip_bad: bool = True):
+                 min_points: int = MIN_POINTS, skip_bad: bool = True, generator: Any = None):
         from .synthetic import SyntheticPairDataset
 
         default = "kitti" if kind == "outdoor" else "3dmatch"
         _setup(self, config if config is not None else default, augment, point_limit, seed, min_points, skip_bad)
         self.kind = kind
-        self.source = SyntheticPairDataset(kind, num_pairs, seed, overlap_range, cache_dir)
+        self.source = SyntheticPairDataset(kind, num_pairs, seed, overlap_range, cache_dir, config=generator)
 
     def __len__(self) -> int:
         return len(self.source)

@@ -8,6 +8,7 @@ geometric embedding; the q·r term is computed as (W_pᵀq)·e so the (N, N, C) 
 from __future__ import annotations
 
 import math
+from typing import Callable
 
 import numpy as np
 import torch
@@ -73,30 +74,65 @@ class GeometricStructureEmbedding(nn.Module):
     def forward(self, points: torch.Tensor) -> torch.Tensor:
         """(B, N, 3) -> (B, N, N, hidden)."""
         d_idx, a_idx = self.indices(points)
-        emb = self._project(self.proj_d, d_idx)
+        inplace = not torch.is_grad_enabled()  # autograd needs the intermediates; inference reuses the buffers
+        emb = self._projector(self.proj_d, d_idx)(d_idx)
+        emb = emb.add_(self.proj_d.bias) if inplace else emb + self.proj_d.bias
         if a_idx.shape[3] == 0:  # a single node has no angle anchor
             return emb
-        inplace = not torch.is_grad_enabled()  # autograd needs the intermediates; inference reuses the buffers
+        project_a = self._projector(self.proj_a, a_idx)
         if self.reduction_a == "max":
             # max_k (x_k + b) = max_k x_k + b exactly, so the bias is added once after the running max.
-            a_emb = self._project(self.proj_a, a_idx[..., 0], bias=False)
+            a_emb = project_a(a_idx[..., 0])
             for k in range(1, a_idx.shape[3]):
-                x = self._project(self.proj_a, a_idx[..., k], bias=False)
+                x = project_a(a_idx[..., k])
                 a_emb = torch.maximum(a_emb, x, out=a_emb) if inplace else torch.maximum(a_emb, x)
             a_emb = a_emb.add_(self.proj_a.bias) if inplace else a_emb + self.proj_a.bias
         else:
-            a_emb = self._project(self.proj_a, a_idx).mean(dim=3)
+            a_emb = (project_a(a_idx) + self.proj_a.bias).mean(dim=3)
         return emb.add_(a_emb) if inplace else emb + a_emb
 
-    def _project(self, linear: nn.Linear, indices: torch.Tensor, bias: bool = True) -> torch.Tensor:
-        """``linear(embedding(indices))`` without building the interleaved sin/cos tensor: the embedding is
-        ``[sin ω0 x, cos ω0 x, sin ω1 x, ...]``, so the product splits into a sine and a cosine part."""
-        flat = indices.reshape(-1, 1) * self.embedding.div_term  # (n, D/2)
-        out = torch.sin(flat) @ linear.weight[:, 0::2].T
-        out.addmm_(torch.cos(flat), linear.weight[:, 1::2].T)
-        if bias:
-            out += linear.bias
-        return out.reshape(*indices.shape, -1)
+    def _projector(self, linear: nn.Linear, indices: torch.Tensor) -> Callable[[torch.Tensor], torch.Tensor]:
+        """A function ``x (...) -> linear.weight @ embedding(x) (..., D)`` (no bias) for indices in the range of
+        ``indices``. The embedding is ``[sin ω0 x, cos ω0 x, sin ω1 x, ...]``, so the product splits into a sine
+        and a cosine part, without building the interleaved tensor.
+
+        At inference, when there are many more indices than table rows, the projection (a smooth function of
+        the scalar index, frequencies ω ≤ 1) is tabulated every ``LUT_STEP`` and interpolated linearly: error
+        ≤ LUT_STEP² / 8 · max|f''| ≈ 1e-6, for a fraction of the matrix products."""
+        div_term = self.embedding.div_term
+
+        def exact(x: torch.Tensor) -> torch.Tensor:
+            return _exact_projection(linear, x.reshape(-1), div_term).reshape(*x.shape, -1)
+
+        if torch.is_grad_enabled() or indices.numel() == 0:
+            return exact
+        lo, hi = float(indices.min()), float(indices.max())
+        rows = int(math.ceil(hi / LUT_STEP)) + 2
+        per_call = indices[..., 0].numel() if indices.dim() == 4 else indices.numel()
+        if lo < 0 or not math.isfinite(hi) or rows * 2 > per_call:
+            return exact
+        table = _exact_projection(linear, torch.arange(rows, device=indices.device, dtype=indices.dtype) * LUT_STEP,
+                                  div_term)
+
+        def interpolated(x: torch.Tensor) -> torch.Tensor:
+            pos = x.reshape(-1) * (1.0 / LUT_STEP)
+            i0 = pos.floor()
+            t = (pos - i0).unsqueeze(1)
+            i0 = i0.long()
+            out = table.index_select(0, i0).lerp_(table.index_select(0, i0 + 1), t)
+            return out.reshape(*x.shape, -1)
+
+        return interpolated
+
+
+LUT_STEP = 1.0 / 512  # a power of two: grid points are exact in float32
+
+
+def _exact_projection(linear: nn.Linear, flat: torch.Tensor, div_term: torch.Tensor) -> torch.Tensor:
+    """(n,) indices -> (n, D) ``linear.weight @ embedding(x)`` (no bias)."""
+    omegas = flat.reshape(-1, 1) * div_term  # (n, D/2)
+    out = torch.sin(omegas) @ linear.weight[:, 0::2].T
+    return out.addmm_(torch.cos(omegas), linear.weight[:, 1::2].T)
 
 
 def _heads(x: torch.Tensor, h: int) -> torch.Tensor:

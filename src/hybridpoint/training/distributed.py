@@ -61,7 +61,7 @@ def setup(backend: str | None = None, device: str | None = None) -> DistContext:
     if use_cuda:
         torch.cuda.set_device(local)
     dev = torch.device(f"cuda:{local}") if use_cuda else torch.device("cpu")
-    if not dist.is_initialized():
+    if world > 1 and not dist.is_initialized():  # one process: no process group (and no port to collide on)
         os.environ.setdefault("MASTER_ADDR", "127.0.0.1")
         os.environ.setdefault("MASTER_PORT", "29500")
         dist.init_process_group(backend, rank=rank, world_size=world)
@@ -153,6 +153,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--root", required=True, help="dataset root, the pairs CSV for --dataset csv, or the "
                         "cache folder of the synthetic-* datasets")
     parser.add_argument("--num-pairs", type=int, default=2000, help="synthetic-*: training pairs")
+    parser.add_argument("--pair-distance", type=float, nargs=2, default=None, metavar=("MIN", "MAX"),
+                        help="synthetic-outdoor: metres between the two scans of a pair (default 10 12)")
     parser.add_argument("--train-metadata", default="train", help="pair pickle or split name")
     parser.add_argument("--val-metadata", default=None, help="pair pickle or split name (default: none)")
     parser.add_argument("--config", default=None, help="preset or config.json (default: the dataset's preset)")
@@ -190,12 +192,19 @@ def main(argv: Sequence[str] | None = None) -> None:
         elif args.dataset == "csv":
             train, val = PairsCSVDataset(args.root, cfg, augment=True), None
         else:
+            from ..data.synthetic import OutdoorConfig
+
             kind = args.dataset.split("-")[1]
             root = Path(args.root)
+            generator, tag = None, ""
+            if kind == "outdoor" and args.pair_distance:
+                generator = OutdoorConfig(pair_distance=tuple(args.pair_distance))
+                tag = f"_{args.pair_distance[0]:g}-{args.pair_distance[1]:g}m"
             train = SyntheticDataset(kind, args.num_pairs, seed=1000, overlap_range=(0.25, 1.0),
-                                     cache_dir=root / f"{kind}_train", config=cfg, augment=True)
+                                     cache_dir=root / f"{kind}{tag}_train", config=cfg, augment=True,
+                                     generator=generator)
             val = SyntheticDataset(kind, max(8, args.num_pairs // 50), seed=9000, overlap_range=(0.3, 1.0),
-                                   cache_dir=root / f"{kind}_val", config=cfg)
+                                   cache_dir=root / f"{kind}{tag}_val", config=cfg, generator=generator)
         seed = cfg.train.seed if args.seed is None else args.seed
         trainer = Trainer(cfg, create_model(cfg, seed), train, val, out_dir=args.out, device=ctx.device,
                           batch_size=args.batch_size, accumulation_steps=args.accumulation_steps, seed=seed,

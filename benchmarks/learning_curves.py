@@ -1,0 +1,143 @@
+"""Learning curves of a training run: loss per step, and registration recall per checkpoint snapshot.
+
+For every ``RUN/snapshots/*.safetensors`` (copies of ``RUN/last/model.safetensors`` taken while training; the
+step is read from the file's metadata) and ``RUN/last``: registration recall on held-out synthetic pairs
+(``--val-pairs`` pairs of seed 9000, never trained on) and on real data, evaluation only — indoor: the
+3DMatch / 3DLoMatch mini lists (RMSE < 0.2 m), outdoor: the KITTI-format scans (frame 0 vs 2-5, RRE < 5°,
+RTE < 2 m), as ``compare_baselines.py`` measures them. Appends to ``OUT/curves.csv`` (steps already there are
+not evaluated again) and draws ``OUT/curves.png`` (smoothed training losses and the recalls).
+
+Usage: python benchmarks/learning_curves.py runs/indoor --kind indoor --out docs/curves/indoor [--val-pairs 12]
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from compare_baselines import DATA, SETTINGS, evaluate, load_pairs, our_method  # noqa: E402
+
+COLUMNS = ["step", "train_loss", "coarse_loss", "fine_loss", "synthetic_val_RR", "3DMatch_RR", "3DLoMatch_RR",
+           "KITTI_RR", "seconds"]
+
+
+def snapshot_step(path: Path) -> int:
+    from safetensors import safe_open
+
+    with safe_open(str(path), framework="pt") as f:
+        return int(json.loads((f.metadata() or {}).get("global_step", "-1")))
+
+
+def smoothed_losses(run: Path, step: int, window: int = 100) -> list[float]:
+    rows = [json.loads(line) for line in (run / "history.jsonl").read_text().splitlines() if line.strip()]
+    rows = [r for r in rows if r.get("type") == "train" and r.get("loss") is not None and r["step"] < step]
+    rows = rows[-window:]
+    return [float(np.mean([r[k] for r in rows])) if rows else float("nan")
+            for k in ("loss", "coarse_loss", "fine_loss")]
+
+
+def synthetic_pairs(kind: str, n: int, cache: Path) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    from hybridpoint.data.synthetic import SyntheticPairDataset
+
+    ds = SyntheticPairDataset(kind, n, seed=9000, overlap_range=(0.3, 1.0), cache_dir=cache)
+    return [(p["src_points"].astype(np.float64), p["ref_points"].astype(np.float64), p["transform"]) for p in ds]
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("run", type=Path)
+    p.add_argument("--kind", choices=["indoor", "outdoor"], required=True)
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--val-pairs", type=int, default=12)
+    p.add_argument("--val-cache", type=Path, default=None, help="cache folder of the held-out synthetic pairs")
+    p.add_argument("--every", type=int, default=1, help="evaluate every k-th snapshot (the last always)")
+    args = p.parse_args()
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    table = args.out / "curves.csv"
+    done = {}
+    if table.is_file():
+        with open(table) as f:
+            done = {int(r["step"]): r for r in csv.DictReader(f)}
+    snaps = {snapshot_step(s): s for s in sorted((args.run / "snapshots").glob("*.safetensors"))}
+    if (args.run / "last" / "model.safetensors").is_file():
+        last = args.run / "last" / "model.safetensors"
+        snaps[snapshot_step(last)] = last
+    steps = sorted(snaps)
+    chosen = [s for i, s in enumerate(steps) if i % args.every == 0 or s == steps[-1]]
+
+    lists = ["3DMatch", "3DLoMatch"] if args.kind == "indoor" else ["KITTI"]
+    have_real = (DATA / ("3dmatch_mini" if args.kind == "indoor" else "kitti_scans")).is_dir()
+    real = {name: load_pairs(name, None) for name in lists} if have_real else {}
+    val = synthetic_pairs(args.kind, args.val_pairs, args.val_cache or Path(f"runs/cache/{args.kind}_val"))
+    val_success = SETTINGS["KITTI" if args.kind == "outdoor" else "3DMatch"]
+    for step in chosen:
+        if step in done:
+            continue
+        t0 = time.perf_counter()
+        method, why = our_method(str(snaps[step]), None, args.kind == "outdoor")
+        if method is None:
+            print(f"step {step}: skipped ({why})")
+            continue
+        row = {"step": step}
+        row.update(zip(COLUMNS[1:4], smoothed_losses(args.run, step)))
+        row["synthetic_val_RR"] = evaluate(method, val, val_success[1], val_success[2])["RR"]
+        for name, pairs in real.items():
+            row[f"{name}_RR"] = evaluate(method, pairs, SETTINGS[name][1], SETTINGS[name][2])["RR"]
+        row["seconds"] = time.perf_counter() - t0
+        done[step] = row
+        print("  ".join(f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}" for k, v in row.items()), flush=True)
+
+    rows = [done[s] for s in sorted(done)]
+    tmp = table.with_suffix(".csv.tmp")
+    with open(tmp, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=COLUMNS, restval="")
+        w.writeheader()
+        w.writerows(rows)
+    tmp.replace(table)
+    plot(args.run, rows, args.out / "curves.png", lists)
+    print(f"wrote {table} and {args.out / 'curves.png'}")
+
+
+def plot(run: Path, rows: list[dict], path: Path, lists: list[str]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    hist = [json.loads(line) for line in (run / "history.jsonl").read_text().splitlines() if line.strip()]
+    train = [r for r in hist if r.get("type") == "train" and r.get("loss") is not None]
+    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4))
+    for key in ("coarse_loss", "fine_loss"):
+        x = np.array([r["step"] for r in train])
+        y = np.array([r[key] for r in train])
+        k = max(1, min(50, len(y) // 5))
+        if len(y) >= k:
+            a.plot(x[k - 1:], np.convolve(y, np.ones(k) / k, mode="valid"), label=f"{key} ({k}-step mean)")
+    a.set_xlabel("step")
+    a.set_title("training loss")
+    a.legend()
+    steps = [int(r["step"]) for r in rows]
+    for key in ["synthetic_val_RR"] + [f"{n}_RR" for n in lists]:
+        vals = [float(r[key]) if r.get(key) not in (None, "") else np.nan for r in rows]
+        b.plot(steps, vals, marker="o", label=key)
+    b.set_ylim(-0.02, 1.02)
+    b.set_xlabel("step")
+    b.set_title("registration recall per checkpoint")
+    b.legend()
+    fig.tight_layout()
+    tmp = path.with_suffix(".tmp.png")
+    fig.savefig(tmp, dpi=90)
+    plt.close(fig)
+    tmp.replace(path)
+
+
+if __name__ == "__main__":
+    main()

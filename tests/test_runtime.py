@@ -1,0 +1,32 @@
+import ctypes
+import sys
+
+import numpy as np
+import pytest
+
+import hybridpoint
+from hybridpoint import runtime
+from tests.helpers import room_pair, tiny_checkpoint
+
+
+@pytest.fixture(scope="module")
+def tiny_model(tmp_path_factory):
+    return hybridpoint.load_model(weights=tiny_checkpoint(tmp_path_factory.mktemp("w") / "t.safetensors"),
+                                  device="cpu")
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc mallopt only")
+def test_tune_allocator_is_idempotent_and_keeps_results(tiny_model):
+    src, ref, _ = room_pair(0)
+    before = hybridpoint.register(src, ref, tiny_model).transform
+    assert hybridpoint.tune_allocator() is True
+    assert hybridpoint.tune_allocator() is True  # second call: cached, no second mallopt
+    buf = np.ones(50_000_000 // 8)  # a large allocation still works (served from the heap now)
+    assert buf.sum() == len(buf)
+    np.testing.assert_array_equal(hybridpoint.register(src, ref, tiny_model).transform, before)
+
+
+def test_tune_allocator_without_mallopt(monkeypatch):
+    monkeypatch.setattr(runtime, "_tuned", None)
+    monkeypatch.setattr(ctypes, "CDLL", lambda *a, **k: (_ for _ in ()).throw(OSError("no libc")))
+    assert runtime.tune_allocator() is False
