@@ -74,21 +74,35 @@ class GeometricStructureEmbedding(nn.Module):
     def forward(self, points: torch.Tensor) -> torch.Tensor:
         """(B, N, 3) -> (B, N, N, hidden)."""
         d_idx, a_idx = self.indices(points)
-        inplace = not torch.is_grad_enabled()  # autograd needs the intermediates; inference reuses the buffers
-        emb = self._projector(self.proj_d, d_idx)(d_idx)
+        project_d = self._projector(self.proj_d, d_idx)
+        project_a = self._projector(self.proj_a, a_idx) if a_idx.shape[3] else None
+        if torch.is_grad_enabled():
+            return self._embed(project_d, project_a, d_idx, a_idx, inplace=False)
+        # Inference: row chunks, so the (B, N, N, hidden) result is the only large buffer (memory and cache).
+        out = d_idx.new_empty(*d_idx.shape, self.proj_d.out_features)
+        d_flat, a_flat = d_idx.reshape(-1), a_idx.reshape(-1, a_idx.shape[3])
+        out_flat = out.view(-1, out.shape[-1])
+        for r in range(0, d_flat.shape[0], EMBED_CHUNK):
+            out_flat[r:r + EMBED_CHUNK] = self._embed(project_d, project_a, d_flat[r:r + EMBED_CHUNK],
+                                                      a_flat[r:r + EMBED_CHUNK], inplace=True)
+        return out
+
+    def _embed(self, project_d: Callable, project_a: Callable | None, d_idx: torch.Tensor, a_idx: torch.Tensor,
+               inplace: bool) -> torch.Tensor:
+        """Distance indices (...), angle indices (..., k) -> (..., hidden)."""
+        emb = project_d(d_idx)
         emb = emb.add_(self.proj_d.bias) if inplace else emb + self.proj_d.bias
-        if a_idx.shape[3] == 0:  # a single node has no angle anchor
+        if project_a is None:  # a single node has no angle anchor
             return emb
-        project_a = self._projector(self.proj_a, a_idx)
         if self.reduction_a == "max":
             # max_k (x_k + b) = max_k x_k + b exactly, so the bias is added once after the running max.
             a_emb = project_a(a_idx[..., 0])
-            for k in range(1, a_idx.shape[3]):
+            for k in range(1, a_idx.shape[-1]):
                 x = project_a(a_idx[..., k])
                 a_emb = torch.maximum(a_emb, x, out=a_emb) if inplace else torch.maximum(a_emb, x)
             a_emb = a_emb.add_(self.proj_a.bias) if inplace else a_emb + self.proj_a.bias
         else:
-            a_emb = (project_a(a_idx) + self.proj_a.bias).mean(dim=3)
+            a_emb = (project_a(a_idx) + self.proj_a.bias).mean(dim=-2)
         return emb.add_(a_emb) if inplace else emb + a_emb
 
     def _projector(self, linear: nn.Linear, indices: torch.Tensor) -> Callable[[torch.Tensor], torch.Tensor]:
@@ -108,7 +122,7 @@ class GeometricStructureEmbedding(nn.Module):
             return exact
         lo, hi = float(indices.min()), float(indices.max())
         rows = int(math.ceil(hi / LUT_STEP)) + 2
-        per_call = indices[..., 0].numel() if indices.dim() == 4 else indices.numel()
+        per_call = indices[..., 0].numel() if indices.dim() == 4 else indices.numel()  # one anchor at a time
         if lo < 0 or not math.isfinite(hi) or rows * 2 > per_call:
             return exact
         table = _exact_projection(linear, torch.arange(rows, device=indices.device, dtype=indices.dtype) * LUT_STEP,
@@ -126,6 +140,7 @@ class GeometricStructureEmbedding(nn.Module):
 
 
 LUT_STEP = 1.0 / 512  # a power of two: grid points are exact in float32
+EMBED_CHUNK = 8192  # rows of the inference embedding computed at a time
 
 
 def _exact_projection(linear: nn.Linear, flat: torch.Tensor, div_term: torch.Tensor) -> torch.Tensor:
