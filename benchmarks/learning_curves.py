@@ -7,6 +7,9 @@ step is read from the file's metadata) and ``RUN/last``: registration recall on 
 RTE < 2 m), as ``compare_baselines.py`` measures them. Appends to ``OUT/curves.csv`` (steps already there are
 not evaluated again) and draws ``OUT/curves.png`` (smoothed training losses and the recalls).
 
+Several runs that continue one another (a warm start) are given as ``RUN:OFFSET``, OFFSET being the step the
+later run started from: ``runs/indoor:0 runs/indoor2:400``.
+
 Usage: python benchmarks/learning_curves.py runs/indoor --kind indoor --out docs/curves/indoor [--val-pairs 12]
 """
 
@@ -35,28 +38,45 @@ def snapshot_step(path: Path) -> int:
         return int(json.loads((f.metadata() or {}).get("global_step", "-1")))
 
 
-def smoothed_losses(run: Path, step: int, window: int = 100) -> list[float]:
-    rows = [json.loads(line) for line in (run / "history.jsonl").read_text().splitlines() if line.strip()]
-    rows = [r for r in rows if r.get("type") == "train" and r.get("loss") is not None and r["step"] < step]
+def parse_run(spec: str) -> tuple[Path, int]:
+    path, _, offset = spec.rpartition(":") if ":" in spec else (spec, "", "0")
+    return Path(path), int(offset)
+
+
+def train_history(runs: list[tuple[Path, int]]) -> list[dict]:
+    """Training records of all runs on one step axis (a later run's records replace an earlier run's from its
+    offset on)."""
+    rows: list[dict] = []
+    for run, offset in runs:
+        rows = [r for r in rows if r["step"] < offset]
+        for line in (run / "history.jsonl").read_text().splitlines():
+            r = json.loads(line) if line.strip() else {}
+            if r.get("type") == "train" and r.get("loss") is not None:
+                rows.append({**r, "step": r["step"] + offset})
+    return rows
+
+
+def smoothed_losses(history: list[dict], step: int, window: int = 100) -> list[float]:
+    rows = [r for r in history if r["step"] < step]
     rows = rows[-window:]
     return [float(np.mean([r[k] for r in rows])) if rows else float("nan")
             for k in ("loss", "coarse_loss", "fine_loss")]
 
 
 def synthetic_pairs(kind: str, n: int, cache: Path) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    from hybridpoint.data.synthetic import SyntheticPairDataset
+    from hybridpoint.training.shipped import held_out_pairs
 
-    ds = SyntheticPairDataset(kind, n, seed=9000, overlap_range=(0.3, 1.0), cache_dir=cache)
+    ds = held_out_pairs(kind, n, cache)
     return [(p["src_points"].astype(np.float64), p["ref_points"].astype(np.float64), p["transform"]) for p in ds]
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("run", type=Path)
+    p.add_argument("runs", nargs="+", help="run folder(s), RUN or RUN:OFFSET")
     p.add_argument("--kind", choices=["indoor", "outdoor"], required=True)
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--val-pairs", type=int, default=12)
-    p.add_argument("--val-cache", type=Path, default=None, help="cache folder of the held-out synthetic pairs")
+    p.add_argument("--cache", type=Path, default=Path("runs/cache"), help="synthetic pair cache root")
     p.add_argument("--every", type=int, default=1, help="evaluate every k-th snapshot (the last always)")
     args = p.parse_args()
 
@@ -66,17 +86,20 @@ def main() -> None:
     if table.is_file():
         with open(table) as f:
             done = {int(r["step"]): r for r in csv.DictReader(f)}
-    snaps = {snapshot_step(s): s for s in sorted((args.run / "snapshots").glob("*.safetensors"))}
-    if (args.run / "last" / "model.safetensors").is_file():
-        last = args.run / "last" / "model.safetensors"
-        snaps[snapshot_step(last)] = last
+    runs = [parse_run(r) for r in args.runs]
+    history = train_history(runs)
+    snaps: dict[int, Path] = {}
+    for run, offset in runs:
+        snaps = {k: v for k, v in snaps.items() if k < offset}
+        files = sorted((run / "snapshots").glob("*.safetensors")) + [run / "last" / "model.safetensors"]
+        snaps.update({snapshot_step(f) + offset: f for f in files if f.is_file()})
     steps = sorted(snaps)
     chosen = [s for i, s in enumerate(steps) if i % args.every == 0 or s == steps[-1]]
 
     lists = ["3DMatch", "3DLoMatch"] if args.kind == "indoor" else ["KITTI"]
     have_real = (DATA / ("3dmatch_mini" if args.kind == "indoor" else "kitti_scans")).is_dir()
     real = {name: load_pairs(name, None) for name in lists} if have_real else {}
-    val = synthetic_pairs(args.kind, args.val_pairs, args.val_cache or Path(f"runs/cache/{args.kind}_val"))
+    val = synthetic_pairs(args.kind, args.val_pairs, args.cache)
     val_success = SETTINGS["KITTI" if args.kind == "outdoor" else "3DMatch"]
     for step in chosen:
         if step in done:
@@ -87,7 +110,7 @@ def main() -> None:
             print(f"step {step}: skipped ({why})")
             continue
         row = {"step": step}
-        row.update(zip(COLUMNS[1:4], smoothed_losses(args.run, step)))
+        row.update(zip(COLUMNS[1:4], smoothed_losses(history, step)))
         row["synthetic_val_RR"] = evaluate(method, val, val_success[1], val_success[2])["RR"]
         for name, pairs in real.items():
             row[f"{name}_RR"] = evaluate(method, pairs, SETTINGS[name][1], SETTINGS[name][2])["RR"]
@@ -102,18 +125,16 @@ def main() -> None:
         w.writeheader()
         w.writerows(rows)
     tmp.replace(table)
-    plot(args.run, rows, args.out / "curves.png", lists)
+    plot(history, rows, args.out / "curves.png", lists)
     print(f"wrote {table} and {args.out / 'curves.png'}")
 
 
-def plot(run: Path, rows: list[dict], path: Path, lists: list[str]) -> None:
+def plot(train: list[dict], rows: list[dict], path: Path, lists: list[str]) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    hist = [json.loads(line) for line in (run / "history.jsonl").read_text().splitlines() if line.strip()]
-    train = [r for r in hist if r.get("type") == "train" and r.get("loss") is not None]
     fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4))
     for key in ("coarse_loss", "fine_loss"):
         x = np.array([r["step"] for r in train])

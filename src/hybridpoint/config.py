@@ -285,9 +285,10 @@ def _presets() -> dict[str, Config]:
         name="indoor-small",
         backbone={"init_dim": 16, "output_dim": 64, "group_norm": 8},
         transformer={"input_dim": 256, "hidden_dim": 64, "output_dim": 64},
-        # Euler angles in [0, 90°) instead of [0, 360°): learnable in a CPU budget, still covering 3DMatch's
-        # relative rotations together with the pairs' own (full rotation left the coarse loss flat at 1.0).
-        train={"augmentation_rotation": 4.0},
+        # No extra rotation augmentation (the synthetic pairs' own relative rotations, 5-60°, remain): with
+        # the reference's full random rotation, or even Euler angles in [0, 90°), the coarse loss stayed flat at
+        # 1.0 for hundreds of CPU steps, as KITTI's (trained without rotation) fell from the start.
+        train={"augmentation_rotation": 0.0},
     )
     presets["outdoor-small"] = presets["kitti"].replace(
         name="outdoor-small",

@@ -1,0 +1,94 @@
+"""The shipped models: present in the package, loadable offline with their embedded config, the default of
+``load_model`` / ``register`` / the CLI, and registering the bundled sample pair."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import hybridpoint
+import hybridpoint.weights as w
+from hybridpoint.errors import CheckpointError, PointCloudError
+from hybridpoint.registration import metrics as M
+
+ROOT = Path(__file__).resolve().parents[1]
+SAMPLES = ROOT / "samples"
+
+
+@pytest.fixture(scope="module")
+def indoor():
+    return hybridpoint.load_model(device="cpu")
+
+
+def sample_pair():
+    from hybridpoint.data.io import read_points
+
+    return (read_points(SAMPLES / "room_src.ply"), read_points(SAMPLES / "room_ref.ply"),
+            np.loadtxt(SAMPLES / "room_gt.txt"))
+
+
+def test_both_models_ship_as_small_fp16_files():
+    assert w.available_models() == {"indoor": True, "outdoor": True}
+    from safetensors import safe_open
+
+    for name, file in w.MODELS.items():
+        path = w.WEIGHTS_DIR / file
+        assert path.stat().st_size <= 25 * 2**20
+        with safe_open(str(path), framework="pt") as f:
+            dtypes = {str(f.get_slice(k).get_dtype()) for k in f.keys()}
+            assert "hybridpoint_config" in (f.metadata() or {})
+        assert "F16" in dtypes and "F32" not in dtypes
+
+
+@pytest.mark.parametrize("name, preset", [("indoor", "indoor-small"), ("outdoor", "outdoor-small")])
+def test_model_names_and_presets_pick_the_shipped_model(name, preset):
+    model = hybridpoint.load_model(config=name, device="cpu")
+    assert model.cfg.name == preset and not model.training
+    assert model.cfg.pyramid.neighbor_limits is not None  # calibrated at training, shipped with the weights
+    full = "3dmatch" if name == "indoor" else "kitti"
+    assert hybridpoint.load_model(config=full, device="cpu").cfg.name == preset
+
+
+def test_default_model_registers_the_bundled_pair(indoor):
+    src, ref, T_gt = sample_pair()
+    result = hybridpoint.register(src, ref)  # no model: the shipped indoor one
+    assert result.success
+    assert M.relative_rotation_error(T_gt, result.transform) < 5.0
+    assert M.relative_translation_error(T_gt, result.transform) < 0.1
+    np.testing.assert_array_equal(hybridpoint.register(src, ref, indoor).transform, result.transform)
+
+
+def test_cli_registers_the_bundled_pair_with_no_flags(tmp_path):
+    out, picture = tmp_path / "T.txt", tmp_path / "aligned.png"
+    proc = subprocess.run([sys.executable, "-m", "hybridpoint.cli", "register", SAMPLES / "room_src.ply",
+                           SAMPLES / "room_ref.ply", "-o", out, "--picture", picture],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    T = np.loadtxt(out)
+    assert M.relative_rotation_error(np.loadtxt(SAMPLES / "room_gt.txt"), T) < 5.0
+    assert picture.stat().st_size > 10_000
+
+
+def test_millimetres_into_the_default_model_suggest_the_fix(indoor):
+    src, ref, _ = sample_pair()
+    with pytest.raises(PointCloudError, match=r"millimetres.*--scale 0\.001.*outdoor"):
+        hybridpoint.register(src * 1000, ref * 1000, indoor)
+
+
+def test_corrupt_default_weights_are_explained(monkeypatch, tmp_path):
+    (tmp_path / "indoor.safetensors").write_bytes(b"not a safetensors file")
+    monkeypatch.setattr(w, "WEIGHTS_DIR", tmp_path)
+    with pytest.raises(CheckpointError, match="indoor.safetensors: corrupt"):
+        hybridpoint.load_model()
+
+
+def test_cli_missing_default_weights_is_one_line(tmp_path):
+    code = ("import hybridpoint.weights as w, pathlib, sys; w.WEIGHTS_DIR = pathlib.Path(sys.argv[1]); "
+            "from hybridpoint.cli import main; main(sys.argv[2:])")
+    proc = subprocess.run([sys.executable, "-c", code, str(tmp_path), "register", str(SAMPLES / "room_src.ply"),
+                           str(SAMPLES / "room_ref.ply")], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "weights are missing" in lines[0] and "--weights" in lines[0]
