@@ -15,7 +15,7 @@ $(BIN)/hybridpoint: pyproject.toml
 env: $(BIN)/hybridpoint
 
 demo: env
-	$(BIN)/hybridpoint register samples/room_src.ply samples/room_ref.ply -o outputs/T_ref_src.txt --picture outputs/aligned.png
+	$(BIN)/hybridpoint register samples/street_src.ply samples/street_ref.ply -o outputs/T_ref_src.txt --picture outputs/aligned.png
 
 test: env
 	$(BIN)/python -m pytest -q

@@ -1,9 +1,11 @@
-"""Install a trained checkpoint as a shipped model (fp16 inside the package) and show that fp16 changes nothing.
+"""Install a trained checkpoint as a shipped model inside the package, and check the installed copy.
 
-Compares the fp32 checkpoint and the installed fp16 copy on the bundled sample pair and on held-out synthetic
-pairs (seed 9000): the largest difference of the estimated transforms and whether each pair's success agrees.
+Compares the checkpoint and the installed copy (fp32 by default; ``--half`` stores fp16) on the bundled sample
+pair and on held-out synthetic pairs (seed 9000): the largest difference of the estimated transforms and whether
+each pair's success agrees. fp16 moved one outdoor pair's transform by 0.3 m (an LGR tie flipping), so the shipped
+models are fp32: 1.7 MB (indoor) and 7.2 MB (outdoor).
 
-Usage: python scripts/ship_weights.py runs/indoor/last/model.safetensors indoor [--pairs 6]
+Usage: python scripts/ship_weights.py runs/indoor/last/model.safetensors indoor [--pairs 6] [--half]
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ def main() -> None:
     p.add_argument("checkpoint", type=Path)
     p.add_argument("name", choices=["indoor", "outdoor"])
     p.add_argument("--pairs", type=int, default=6)
+    p.add_argument("--half", action="store_true", help="store fp16")
     p.add_argument("--cache", type=Path, default=Path("runs/cache"), help="synthetic pair cache root")
     args = p.parse_args()
 
@@ -38,10 +41,10 @@ def main() -> None:
     extra = {"global_step": json.loads(meta.get("global_step", "null")),
              "trained_on": f"synthetic-{args.name} (hybridpoint.data.synthetic)"}
     full = hybridpoint.load_model(weights=args.checkpoint, device="cpu")
-    path = install_weights(args.checkpoint, args.name, half=True, extra=extra)
+    path = install_weights(args.checkpoint, args.name, half=args.half, extra=extra)
     half = hybridpoint.load_model(config=args.name, device="cpu")
-    print(f"installed {path} ({path.stat().st_size / 2**20:.2f} MB, fp16, step {extra['global_step']}, "
-          f"{sum(q.numel() for q in half.parameters()):,} parameters)")
+    print(f"installed {path} ({path.stat().st_size / 2**20:.2f} MB, {'fp16' if args.half else 'fp32'}, step "
+          f"{extra['global_step']}, {sum(q.numel() for q in half.parameters()):,} parameters)")
 
     pairs = []
     if args.name == "indoor":
@@ -58,10 +61,11 @@ def main() -> None:
         ok = [bool(M.rmse_src(src, T_gt, r.transform) < 0.2) if args.name == "indoor"
               else bool(M.kitti_success(T_gt, r.transform, 5.0, 2.0)) for r in (a, b)]
         agree += ok[0] == ok[1]
-        print(f"{label:7s} fp32 ok {ok[0]!s:5s} fp16 ok {ok[1]!s:5s} max |dT| {diff:.2e}  "
+        print(f"{label:7s} checkpoint ok {ok[0]!s:5s} installed ok {ok[1]!s:5s} max |dT| {diff:.2e}  "
               f"RRE {M.relative_rotation_error(T_gt, b.transform):.2f} deg  "
               f"RTE {M.relative_translation_error(T_gt, b.transform):.3f} m")
-    print(f"fp16 vs fp32: success agrees on {agree}/{len(pairs)} pairs, largest transform difference {worst:.2e}")
+    print(f"installed vs checkpoint: success agrees on {agree}/{len(pairs)} pairs, largest transform difference "
+          f"{worst:.2e}")
 
 
 if __name__ == "__main__":

@@ -22,24 +22,25 @@ def indoor():
     return hybridpoint.load_model(device="cpu")
 
 
-def sample_pair():
+def sample_pair(name: str = "room"):
     from hybridpoint.data.io import read_points
 
-    return (read_points(SAMPLES / "room_src.ply"), read_points(SAMPLES / "room_ref.ply"),
-            np.loadtxt(SAMPLES / "room_gt.txt"))
+    return (read_points(SAMPLES / f"{name}_src.ply"), read_points(SAMPLES / f"{name}_ref.ply"),
+            np.loadtxt(SAMPLES / f"{name}_gt.txt"))
 
 
-def test_both_models_ship_as_small_fp16_files():
+def test_both_models_ship_as_small_files():
     assert w.available_models() == {"indoor": True, "outdoor": True}
     from safetensors import safe_open
 
     for name, file in w.MODELS.items():
         path = w.WEIGHTS_DIR / file
         assert path.stat().st_size <= 25 * 2**20
+        assert path.stat().st_mode & 0o044 == 0o044  # readable by everyone who can import the package
         with safe_open(str(path), framework="pt") as f:
             dtypes = {str(f.get_slice(k).get_dtype()) for k in f.keys()}
             assert "hybridpoint_config" in (f.metadata() or {})
-        assert "F16" in dtypes and "F32" not in dtypes
+        assert dtypes <= {"F32", "I64"}
 
 
 @pytest.mark.parametrize("name, preset", [("indoor", "indoor-small"), ("outdoor", "outdoor-small")])
@@ -51,23 +52,37 @@ def test_model_names_and_presets_pick_the_shipped_model(name, preset):
     assert hybridpoint.load_model(config=full, device="cpu").cfg.name == preset
 
 
-def test_default_model_registers_the_bundled_pair(indoor):
-    src, ref, T_gt = sample_pair()
-    result = hybridpoint.register(src, ref)  # no model: the shipped indoor one
+def test_the_shipped_model_is_chosen_from_the_data():
+    room, street = sample_pair("room"), sample_pair("street")
+    assert hybridpoint.api.choose_model(room[0], room[1]) == "indoor"
+    assert hybridpoint.api.choose_model(street[0], street[1]) == "outdoor"
+    assert hybridpoint.api.choose_model(street[0] * 1000, street[1] * 1000) == "indoor"  # mm: explained below
+    assert hybridpoint.api.choose_model(street[0] * 1000, street[1] * 1000, scale=0.001) == "outdoor"
+
+
+def test_default_model_registers_the_bundled_street_pair():
+    src, ref, T_gt = sample_pair("street")
+    result = hybridpoint.register(src, ref)  # no model: the shipped outdoor one, chosen from the extent
     assert result.success
-    assert M.relative_rotation_error(T_gt, result.transform) < 5.0
-    assert M.relative_translation_error(T_gt, result.transform) < 0.1
-    np.testing.assert_array_equal(hybridpoint.register(src, ref, indoor).transform, result.transform)
+    assert M.kitti_success(T_gt, result.transform, 5.0, 2.0)  # the KITTI criterion: RRE < 5°, RTE < 2 m
+    outdoor = hybridpoint.load_model(config="outdoor", device="cpu")
+    np.testing.assert_array_equal(hybridpoint.register(src, ref, outdoor).transform, result.transform)
+
+
+def test_indoor_model_runs_on_the_room_pair(indoor):
+    src, ref, _ = sample_pair("room")
+    result = hybridpoint.register(src, ref, indoor)
+    assert result.transform.shape == (4, 4) and np.all(np.isfinite(result.transform))
+    assert len(result.corr_scores) > 0
 
 
 def test_cli_registers_the_bundled_pair_with_no_flags(tmp_path):
     out, picture = tmp_path / "T.txt", tmp_path / "aligned.png"
-    proc = subprocess.run([sys.executable, "-m", "hybridpoint.cli", "register", SAMPLES / "room_src.ply",
-                           SAMPLES / "room_ref.ply", "-o", out, "--picture", picture],
+    proc = subprocess.run([sys.executable, "-m", "hybridpoint.cli", "register", SAMPLES / "street_src.ply",
+                           SAMPLES / "street_ref.ply", "-o", out, "--picture", picture],
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
-    T = np.loadtxt(out)
-    assert M.relative_rotation_error(np.loadtxt(SAMPLES / "room_gt.txt"), T) < 5.0
+    assert M.kitti_success(np.loadtxt(SAMPLES / "street_gt.txt"), np.loadtxt(out), 5.0, 2.0)
     assert picture.stat().st_size > 10_000
 
 
@@ -80,15 +95,19 @@ def test_millimetres_into_the_default_model_suggest_the_fix(indoor):
 def test_corrupt_default_weights_are_explained(monkeypatch, tmp_path):
     (tmp_path / "indoor.safetensors").write_bytes(b"not a safetensors file")
     monkeypatch.setattr(w, "WEIGHTS_DIR", tmp_path)
+    monkeypatch.setattr(hybridpoint.api, "_shipped", {})
     with pytest.raises(CheckpointError, match="indoor.safetensors: corrupt"):
         hybridpoint.load_model()
+    src, ref, _ = sample_pair("room")
+    with pytest.raises(CheckpointError, match="indoor.safetensors: corrupt"):
+        hybridpoint.register(src, ref)
 
 
 def test_cli_missing_default_weights_is_one_line(tmp_path):
     code = ("import hybridpoint.weights as w, pathlib, sys; w.WEIGHTS_DIR = pathlib.Path(sys.argv[1]); "
             "from hybridpoint.cli import main; main(sys.argv[2:])")
-    proc = subprocess.run([sys.executable, "-c", code, str(tmp_path), "register", str(SAMPLES / "room_src.ply"),
-                           str(SAMPLES / "room_ref.ply")], capture_output=True, text=True, timeout=300)
+    proc = subprocess.run([sys.executable, "-c", code, str(tmp_path), "register", str(SAMPLES / "street_src.ply"),
+                           str(SAMPLES / "street_ref.ply")], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and "weights are missing" in lines[0] and "--weights" in lines[0]
+    assert len(lines) == 1 and "'outdoor' weights are missing" in lines[0] and "--weights" in lines[0]

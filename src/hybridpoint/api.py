@@ -129,6 +129,27 @@ def load_model(weights: str | Path | None = None, config: str | Path | Config | 
     return model.to(device).eval()
 
 
+OUTDOOR_EXTENT = (30.0, 1000.0)  # metres: a scene this large goes to the outdoor model when none is given
+_shipped: dict[tuple[str, str], HybridPoint] = {}
+
+
+def choose_model(src: Any, ref: Any, scale: float = 1.0) -> str:
+    """``"outdoor"`` when the larger cloud spans 30-1000 m (LiDAR scans), else ``"indoor"`` (rooms, objects;
+    and millimetre input, which the indoor model's scale check then explains)."""
+    extent = max(float(np.max(p.max(0) - p.min(0))) * abs(scale) if len(p) else 0.0
+                 for p in (as_points(src, "src"), as_points(ref, "ref")))
+    return "outdoor" if OUTDOOR_EXTENT[0] < extent <= OUTDOOR_EXTENT[1] else "indoor"
+
+
+def shipped_model(name: str, device: str | torch.device | None = None) -> HybridPoint:
+    """The shipped ``indoor`` / ``outdoor`` model, loaded once per process and device."""
+    dev = torch.device(device) if device is not None else default_device()
+    key = (name, str(dev))
+    if key not in _shipped:
+        _shipped[key] = load_model(config=name, device=dev)
+    return _shipped[key]
+
+
 def prepare_cloud(points: Any, name: str, cfg: Config, voxelize: bool | str = "auto",
                   scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """Validate, scale, optionally shift and voxelise one cloud for the model.
@@ -176,7 +197,8 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
 
     Args:
         src / ref: (N, 3) arrays, torch tensors, Open3D point clouds or file paths.
-        model: from ``load_model``; default the shipped model.
+        model: from ``load_model``; default the shipped model that fits the data (:func:`choose_model`: outdoor
+            for scenes spanning 30-1000 m, else indoor).
         voxelize: ``"auto"`` grid-subsamples at the model's input voxel when the cloud is denser than it;
             True always, False never (the reference feeds its input as is).
         scale: multiply coordinates by this first (e.g. 0.001 for millimetres); the transform is returned in the
@@ -191,7 +213,8 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
     from .data.pyramid import build_pyramid
 
     if model is None:
-        model = load_model(device=device)
+        src, ref = as_points(src, "src"), as_points(ref, "ref")  # read files once
+        model = shipped_model(choose_model(src, ref, scale), device)
     if estimator not in ("lgr", "ransac"):
         raise ConfigError(f"unknown estimator '{estimator}' (use 'lgr' or 'ransac')")
     cfg = model.cfg

@@ -26,7 +26,8 @@ WeightsOpt = typer.Option(None, "--weights", "-w", help="Checkpoint: official .p
                           "(default: the shipped model).")
 ConfigOpt = typer.Option(None, "--config", "-c", help="Preset name (3dmatch, kitti, geotransformer-3dmatch, ...) "
                          "or a config.json.")
-ModelOpt = typer.Option(None, "--model", "-m", help="Shipped model: indoor or outdoor.")
+ModelOpt = typer.Option(None, "--model", "-m", help="Shipped model: indoor or outdoor (default: chosen from the "
+                        "clouds' extent, outdoor for 30-1000 m scenes).")
 DeviceOpt = typer.Option(None, "--device", help="cpu, cuda, cuda:1 ... (default: CUDA when available).")
 ScaleOpt = typer.Option(1.0, "--scale", help="Multiply coordinates by this first (0.001 for millimetres).")
 
@@ -37,13 +38,16 @@ def _fail(message: str, code: int = 2) -> None:
 
 
 def _model(weights, config, model_name, device):
-    from .api import load_model
+    """The model to run; None lets ``register`` pick the shipped model that fits each pair."""
+    from .api import load_model, shipped_model
 
     if model_name is not None:
         if model_name not in ("indoor", "outdoor"):
             _fail(f"unknown model '{model_name}' (use indoor or outdoor)")
         if weights is None:
-            config = model_name
+            return shipped_model(model_name, device)
+    if weights is None and config is None:
+        return None
     return load_model(weights=weights, config=config, device=device)
 
 
@@ -81,7 +85,7 @@ def register(
     from .api import register as run_register
 
     net = _model(weights, config, model, device)
-    result = run_register(src, ref, net, scale=scale, estimator=estimator)
+    result = run_register(src, ref, net, scale=scale, estimator=estimator, device=device)
     if output is not None:
         _write_transform(output, result)
     if picture is not None:
@@ -165,7 +169,7 @@ def register_many(
             if (row["ref"], row["src"]) in done:
                 continue
             try:
-                result = run_register(row["src"], row["ref"], net, scale=scale)
+                result = run_register(row["src"], row["ref"], net, scale=scale, device=device)
                 rec = {"ref": row["ref"], "src": row["src"], **result.to_dict()}
                 ok += result.success
                 failed += not result.success
@@ -227,7 +231,7 @@ def visualize(
     else:
         from .api import register as run_register
 
-        result = run_register(src, ref, _model(weights, config, model, device), scale=scale)
+        result = run_register(src, ref, _model(weights, config, model, device), scale=scale, device=device)
         T = read_transform(transform) if transform is not None else result.transform
     inliers = result.inlier_mask if result is not None else None
     if output is not None:

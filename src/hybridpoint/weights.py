@@ -2,7 +2,7 @@
 
 ``indoor`` (3DMatch-like scans, 2.5 cm voxels) and ``outdoor`` (KITTI-like LiDAR, 0.3 m voxels) are the
 ``indoor-small`` / ``outdoor-small`` presets trained on the project's synthetic data (see the README's
-"Shipped models"); they are stored as fp16 safetensors with their config embedded and load as float32.
+"Shipped models"); they are stored as float32 safetensors with their config embedded.
 """
 
 from __future__ import annotations
@@ -46,10 +46,10 @@ def available_models() -> dict[str, bool]:
     return {name: (WEIGHTS_DIR / file).is_file() for name, file in MODELS.items()}
 
 
-def install_weights(checkpoint: str | Path, name: str, half: bool = True, extra: dict | None = None) -> Path:
+def install_weights(checkpoint: str | Path, name: str, half: bool = False, extra: dict | None = None) -> Path:
     """Copy a trained checkpoint (ours or official) into the package as the shipped model ``name``.
 
-    Stored as fp16 by default (``half``); the embedded config travels along. Returns the written path.
+    ``half`` stores fp16 (loaded back as float32); the embedded config travels along. Returns the written path.
     """
     from .model.checkpoint import load_checkpoint, save_checkpoint
 

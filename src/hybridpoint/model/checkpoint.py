@@ -112,6 +112,9 @@ def save_checkpoint(model: HybridPoint, path: str | Path, half: bool = False, ex
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     os.close(fd)
     try:
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp's 0600 would make shipped or shared weights unreadable to others
         save_file(state, tmp, metadata=meta)
         os.replace(tmp, path)
     except BaseException:
