@@ -156,6 +156,8 @@ def main() -> None:
         pairs = load_pairs(name, args.max_pairs)
         if kitti not in models:
             w, c = (args.kitti_weights, args.kitti_config) if kitti else (args.weights, args.config)
+            if w is None and c is None:
+                c = "outdoor" if kitti else "indoor"  # the shipped model for the list
             models[kitti], why = our_method(w, c, kitti)
             if models[kitti] is None:
                 print(f"note: our model skipped for {'KITTI' if kitti else '3DMatch/3DLoMatch'}: {why}")

@@ -111,3 +111,10 @@ def test_cli_missing_default_weights_is_one_line(tmp_path):
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "'outdoor' weights are missing" in lines[0] and "--weights" in lines[0]
+
+
+def test_a_street_into_the_indoor_model_is_refused_before_running_out_of_memory(indoor):
+    src, ref, _ = sample_pair("street")
+    big = np.concatenate([ref + [dx, 0, 0] for dx in (0, 150, 300)])  # ~450 m of street
+    with pytest.raises(PointCloudError, match=r"nodes .*outdoor model"):
+        hybridpoint.register(src, big, indoor)

@@ -189,6 +189,21 @@ def _check_scale(points: np.ndarray, name: str, cfg: Config) -> None:
             "is the scale right? pass a scale (CLI --scale) so that units are metres, or use the indoor model")
 
 
+MAX_EMBEDDING_BYTES = 4 * 2**30  # the (N, N, hidden) geometric embedding of one cloud
+
+
+def _check_nodes(node_counts: np.ndarray, cfg: Config) -> None:
+    """A clear error instead of running out of memory when a cloud gives far too many nodes for the model."""
+    coarse = cfg.pyramid.voxel_size(cfg.pyramid.num_stages - 1)
+    for name, n in zip(("ref", "src"), node_counts):
+        need = 4.0 * int(n) ** 2 * cfg.transformer.hidden_dim
+        if need > MAX_EMBEDDING_BYTES:
+            raise PointCloudError(
+                f"{name} gives {int(n)} nodes on the model's {coarse:g} m coarsest grid; the geometric transformer "
+                f"would need ~{need / 2**30:.0f} GB: is it a large outdoor scan? use the outdoor model "
+                "(CLI --model outdoor), or check the units (--scale)")
+
+
 def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: str | torch.device | None = None,
              voxelize: bool | str = "auto", scale: float = 1.0, neighbor_limits: list[int] | None = None,
              num_correspondences: int | None = None, estimator: str = "lgr", ransac_iterations: int = 1000,
@@ -232,6 +247,7 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
         neighbor_limits = calibrate_neighbor_limits([[ref_pts, src_pts]], cfg)
     # upsampling[0] is computed by the reference but never read by the decoder.
     pyramid = build_pyramid([ref_pts, src_pts], cfg, neighbor_limits=neighbor_limits, full_upsampling=False)
+    _check_nodes(pyramid.lengths[-1], cfg)
     batch = pyramid.to_torch(dev)
     timings["preprocess"] = time.perf_counter() - start
     with torch.inference_mode():
