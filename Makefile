@@ -15,6 +15,7 @@ $(BIN)/hybridpoint: pyproject.toml
 env: $(BIN)/hybridpoint
 
 demo: env
+	mkdir -p outputs
 	$(BIN)/hybridpoint register samples/street_src.ply samples/street_ref.ply -o outputs/T_ref_src.txt --picture outputs/aligned.png
 
 test: env
