@@ -18,7 +18,6 @@ import argparse
 import os
 import socket
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any, Callable, Sequence
 
 import numpy as np
@@ -173,7 +172,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     args = parser.parse_args(argv)
 
     from ..config import get_config
-    from ..data.datasets import KittiDataset, PairsCSVDataset, SyntheticDataset, ThreeDMatchDataset
+    from ..data.datasets import KittiDataset, PairsCSVDataset, ThreeDMatchDataset
     from ..model.checkpoint import create_model
     from .trainer import Trainer
 
@@ -192,19 +191,10 @@ def main(argv: Sequence[str] | None = None) -> None:
         elif args.dataset == "csv":
             train, val = PairsCSVDataset(args.root, cfg, augment=True), None
         else:
-            from ..data.synthetic import OutdoorConfig
+            from .shipped import training_sets
 
-            kind = args.dataset.split("-")[1]
-            root = Path(args.root)
-            generator, tag = None, ""
-            if kind == "outdoor" and args.pair_distance:
-                generator = OutdoorConfig(pair_distance=tuple(args.pair_distance))
-                tag = f"_{args.pair_distance[0]:g}-{args.pair_distance[1]:g}m"
-            train = SyntheticDataset(kind, args.num_pairs, seed=1000, overlap_range=(0.25, 1.0),
-                                     cache_dir=root / f"{kind}{tag}_train", config=cfg, augment=True,
-                                     generator=generator)
-            val = SyntheticDataset(kind, max(8, args.num_pairs // 50), seed=9000, overlap_range=(0.3, 1.0),
-                                   cache_dir=root / f"{kind}{tag}_val", config=cfg, generator=generator)
+            train, val = training_sets(args.dataset.split("-")[1], args.root, args.num_pairs, cfg,
+                                       pair_distance=args.pair_distance)
         seed = cfg.train.seed if args.seed is None else args.seed
         trainer = Trainer(cfg, create_model(cfg, seed), train, val, out_dir=args.out, device=ctx.device,
                           batch_size=args.batch_size, accumulation_steps=args.accumulation_steps, seed=seed,
