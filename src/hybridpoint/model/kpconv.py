@@ -16,7 +16,7 @@ import torch.nn as nn
 from .ops import gather_rows
 
 _PAD_COORD = 1e6  # padded neighbours sit far away and get zero influence
-_CHUNK = 8192  # query rows per step: bounds the (rows, H, K) influence tensor
+_CHUNK = 2048  # query rows per step: bounds the (rows, H, K) influence tensor
 
 
 def kernel_point_disposition(kernel_size: int = 15, num_candidates: int = 100, seed: int | None = None,
@@ -110,6 +110,29 @@ class KPConv(nn.Module):
         rng = rng if rng is not None else np.random.default_rng()
         self.kernel_points.copy_(torch.from_numpy(random_kernel_points(self.kernel_size, self.radius, rng)))
 
+    def _distance_kernel(self) -> torch.Tensor:
+        """(7, K) matrix such that ``[x, y, z, x², y², z², 1] @ it`` is |p - k|² / sigma² for each kernel point k."""
+        kernel, inv = self.kernel_points, 1.0 / self.sigma**2
+        return torch.cat([kernel.T * (-2.0 * inv), kernel.new_full((3, len(kernel)), inv),
+                          kernel.pow(2).sum(-1, keepdim=True).T * inv], 0)
+
+    @staticmethod
+    def _influence(neighbors: torch.Tensor, queries: torch.Tensor, kernel: torch.Tensor) -> torch.Tensor:
+        """Linear influence ``max(0, 1 - |p - q - k| / sigma)``: (m, H, 3), (m, 3), (7, K) -> (m, H, K).
+
+        |x - k|² = |x|² - 2x·k + |k|² as one GEMM, then clamping to [0, 1] before the root gives the ``max(0, .)``.
+        Float32 round-off of the expansion (~5e-10 m²) only matters for a neighbour within ~1e-4 m of a kernel point
+        other than the centre (the centre and the query itself are exact), which changes one weight by < 5e-4.
+        Nothing here needs a gradient (kernel points and coordinates are fixed), so it all runs in place.
+        """
+        m, h, _ = neighbors.shape
+        terms = neighbors.new_empty((m, h, 7))
+        rel = torch.sub(neighbors, queries.unsqueeze(1), out=terms[..., :3])
+        torch.square(rel, out=terms[..., 3:6])
+        terms[..., 6] = 1.0
+        influence = (terms.view(m * h, 7) @ kernel).view(m, h, -1)
+        return influence.clamp_(0.0, 1.0).sqrt_().neg_().add_(1.0)
+
     def forward(self, s_feats: torch.Tensor, q_points: torch.Tensor, s_points: torch.Tensor,
                 neighbor_indices: torch.Tensor) -> torch.Tensor:
         """
@@ -126,24 +149,20 @@ class KPConv(nn.Module):
         padded_feats = torch.cat([s_feats, s_feats.new_zeros((1, s_feats.shape[1]))], 0)
         # The reference divides by the neighbours whose features sum to > 0; summing before the gather gives the
         # same bits for a fraction of the work.
-        feat_positive = padded_feats.sum(-1) > 0
+        feat_positive = (padded_feats.sum(-1) > 0).to(s_feats.dtype)
         weights = self.weights.reshape(-1, self.out_channels)
-        kernel = self.kernel_points
-        kernel_sq = kernel.pow(2).sum(-1)
+        kernel = self._distance_kernel()
         outputs = []
         for start in range(0, neighbor_indices.shape[0], _CHUNK):
             idx = neighbor_indices[start:start + _CHUNK]
-            rel = gather_rows(padded_points, idx) - q_points[start:start + _CHUNK].unsqueeze(1)  # (m, H, 3)
-            # |x - k|² = |x|² - 2x·k + |k|² as one GEMM. Its float32 round-off (~5e-10 m²) only matters for a
-            # neighbour within ~1e-4 m of a kernel point other than the centre (the centre point and the query
-            # itself are exact), which changes one weight by < 5e-4.
-            sq = torch.addmm(kernel_sq, rel.reshape(-1, 3), kernel.T, alpha=-2.0).reshape(*rel.shape[:2], -1)
-            sq.add_(rel.pow(2).sum(-1, keepdim=True))  # (m, H, K)
-            influence = sq.clamp_(min=0.0).sqrt_().mul_(-1.0 / self.sigma).add_(1.0).clamp_(min=0.0)
-            weighted = torch.einsum("mhk,mhc->mkc", influence, gather_rows(padded_feats, idx))  # (m, K, C)
-            out = weighted.reshape(weighted.shape[0], -1) @ weights  # (m, C_out)
-            neighbor_num = feat_positive[idx].sum(-1).clamp(min=1)
-            outputs.append(out / neighbor_num.unsqueeze(1))
+            m, h = idx.shape
+            flat = idx.reshape(-1)
+            influence = self._influence(torch.index_select(padded_points, 0, flat).view(m, h, 3),
+                                        q_points[start:start + _CHUNK], kernel)  # (m, H, K)
+            neighbor_feats = torch.index_select(padded_feats, 0, flat).view(m, h, -1)
+            weighted = torch.bmm(influence.transpose(1, 2), neighbor_feats)  # (m, K, C_in), BLAS reads it transposed
+            neighbor_num = torch.index_select(feat_positive, 0, flat).view(m, h).sum(-1).clamp_(min=1)
+            outputs.append((weighted.reshape(m, -1) @ weights) / neighbor_num.unsqueeze(1))
         out = torch.cat(outputs, 0) if len(outputs) != 1 else outputs[0]
         if self.bias is not None:
             out = out + self.bias
@@ -158,8 +177,20 @@ class GroupNorm(nn.Module):
         self.norm = nn.GroupNorm(num_groups, num_channels)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """(N, C) -> (N, C)."""
-        return self.norm(x.transpose(0, 1).unsqueeze(0)).squeeze(0).transpose(0, 1)
+        """(N, C) -> (N, C).
+
+        ``nn.GroupNorm`` on the (1, C, N) transpose, computed on the (N, C) layout directly: the transposed copies
+        in and out, and its strided reduction, cost several times the normalisation itself. Two passes (mean, then
+        the centred squares) with torch's pairwise sums keep float32 round-off at the native kernel's level."""
+        n, c = x.shape
+        groups, width = self.norm.num_groups, c // self.norm.num_groups
+        mean = x.sum(0).view(groups, width).sum(1) / (n * width)
+        centred = x - mean.repeat_interleave(width)
+        squares = centred * centred if torch.is_grad_enabled() else centred.square_()
+        var = squares.sum(0).view(groups, width).sum(1) / (n * width)
+        scale = (var + self.norm.eps).rsqrt().repeat_interleave(width) * self.norm.weight
+        shift = self.norm.bias - mean.repeat_interleave(width) * scale
+        return torch.addcmul(shift, x, scale)
 
 
 class UnaryBlock(nn.Module):

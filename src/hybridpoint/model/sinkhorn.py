@@ -13,6 +13,7 @@ import torch
 import torch.nn as nn
 
 _INF = 1e12
+_CHECK_EVERY = 10  # rounds between fixed-point checks of the exponential-domain iteration
 
 
 class LearnableLogOptimalTransport(nn.Module):
@@ -81,20 +82,46 @@ class LearnableLogOptimalTransport(nn.Module):
         kernel = torch.exp(shifted.to(dtype))  # masked entries: exp(-inf) = 0
         kernel_t = kernel.transpose(1, 2).contiguous()
         mu, nu = torch.exp(log_mu.to(dtype)), torch.exp(log_nu.to(dtype))
-        tiny = torch.finfo(dtype).tiny
-        a = torch.ones_like(mu)
-        b = torch.ones_like(nu)
-        # Row-vector products (1, K) x (K, K) are several times faster than matrix-vector bmm on CPU. Products
-        # of a tiny scaling and a tiny kernel entry underflow to subnormals, which are ~20x slower on x86 and
-        # contribute nothing (< 1e-308): flush them to zero while iterating.
+        # Products of a tiny scaling and a tiny kernel entry underflow to subnormals, which are ~20x slower on x86
+        # and contribute nothing (< 1e-308): flush them to zero while iterating.
         flushed = scores.device.type == "cpu" and torch.set_flush_denormal(True)
         try:
-            for _ in range(self.num_iterations):
-                a = mu / torch.bmm(b.unsqueeze(1), kernel_t).squeeze(1).clamp(min=tiny)
-                b = nu / torch.bmm(a.unsqueeze(1), kernel).squeeze(1).clamp(min=tiny)
+            a, b = self._scale(kernel, kernel_t, mu, nu)
         finally:
             if flushed:
                 torch.set_flush_denormal(False)
         out = shifted.double() + torch.log(a.double()).unsqueeze(2) + torch.log(b.double()).unsqueeze(1)
         out = out.masked_fill(pad_mask | ~torch.isfinite(out), -_INF)
         return out.to(scores.dtype)
+
+    def _scale(self, kernel: torch.Tensor, kernel_t: torch.Tensor, mu: torch.Tensor,
+               nu: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The Sinkhorn scaling vectors after ``num_iterations`` rounds: (B, N, M), (B, M, N), (B, N), (B, M) ->
+        (B, N), (B, M).
+
+        Most patches reach a fixed point in float arithmetic long before the last round: once a round leaves
+        ``b`` bitwise unchanged, every later round reproduces the same ``a`` and ``b``. Such patches are set
+        aside every few rounds and the rest iterate on, so the result is that of all rounds at a fraction of the
+        cost (the (B, N, M) kernels stream from memory on every round). Row-vector products (1, K) x (K, K) are
+        several times faster than matrix-vector bmm on CPU.
+        """
+        tiny = torch.finfo(kernel.dtype).tiny
+        a_out, b_out = torch.ones_like(mu), torch.ones_like(nu)
+        active = torch.arange(len(mu), device=mu.device)
+        a, b = a_out, b_out
+        for step in range(1, self.num_iterations + 1):
+            previous = b
+            a = mu / torch.bmm(b.unsqueeze(1), kernel_t).squeeze(1).clamp(min=tiny)
+            b = nu / torch.bmm(a.unsqueeze(1), kernel).squeeze(1).clamp(min=tiny)
+            if step % _CHECK_EVERY == 0 and step < self.num_iterations:
+                fixed = (b == previous).all(1)
+                if bool(fixed.any()):
+                    done = active[fixed]
+                    a_out[done], b_out[done] = a[fixed], b[fixed]
+                    keep = ~fixed
+                    if not bool(keep.any()):
+                        return a_out, b_out
+                    active, a, b, mu, nu = active[keep], a[keep], b[keep], mu[keep], nu[keep]
+                    kernel, kernel_t = kernel[keep], kernel_t[keep]
+        a_out[active], b_out[active] = a, b
+        return a_out, b_out

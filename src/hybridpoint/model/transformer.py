@@ -140,7 +140,7 @@ class GeometricStructureEmbedding(nn.Module):
 
 
 LUT_STEP = 1.0 / 512  # a power of two: grid points are exact in float32
-EMBED_CHUNK = 8192  # rows of the inference embedding computed at a time
+EMBED_CHUNK = 2048  # rows of the inference embedding computed at a time
 
 
 def _exact_projection(linear: nn.Linear, flat: torch.Tensor, div_term: torch.Tensor) -> torch.Tensor:

@@ -1,0 +1,59 @@
+"""KPConv and GroupNorm against direct, unoptimised formulas (the reference's)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from hybridpoint.model.kpconv import KPConv, GroupNorm
+
+
+@pytest.mark.parametrize("offset", [0.0, 50.0])
+def test_group_norm_equals_torch_on_the_transpose(offset):
+    torch.manual_seed(0)
+    x = (torch.randn(3000, 64) * 2.0 + offset).double().requires_grad_()
+    norm = GroupNorm(8, 64).double()
+    with torch.no_grad():
+        norm.norm.weight.normal_()
+        norm.norm.bias.normal_()
+    ours = norm(x)
+    ref = norm.norm(x.transpose(0, 1).unsqueeze(0)).squeeze(0).transpose(0, 1)
+    torch.testing.assert_close(ours, ref, rtol=1e-9, atol=1e-9)
+    grad = torch.randn_like(ours)
+    g_ours = torch.autograd.grad(ours, x, grad, retain_graph=True)[0]
+    g_ref = torch.autograd.grad(ref, x, grad)[0]
+    torch.testing.assert_close(g_ours, g_ref, rtol=1e-7, atol=1e-9)
+    with torch.no_grad():  # the in-place inference path
+        torch.testing.assert_close(norm(x), ref, rtol=1e-9, atol=1e-9)
+
+
+def reference_kpconv(conv: KPConv, feats, q_points, s_points, neighbors):
+    """GeoTransformer's KPConv.forward, literally."""
+    s_points = torch.cat([s_points, torch.zeros_like(s_points[:1]) + 1e6], 0)
+    neighbors_pts = s_points[neighbors] - q_points.unsqueeze(1)  # (M, H, 3)
+    diff = neighbors_pts.unsqueeze(2) - conv.kernel_points  # (M, H, K, 3)
+    sq = torch.sum(diff**2, dim=3)
+    weights = torch.clamp(1 - torch.sqrt(sq) / conv.sigma, min=0.0).transpose(1, 2)  # (M, K, H)
+    padded = torch.cat((feats, torch.zeros_like(feats[:1])), 0)
+    neighbor_feats = padded[neighbors]
+    weighted = torch.matmul(weights, neighbor_feats).permute(1, 0, 2)  # (K, M, C)
+    out = torch.matmul(weighted, conv.weights).sum(0)
+    neighbor_num = torch.gt(neighbor_feats.sum(-1), 0.0).sum(-1).clamp(min=1).unsqueeze(1)
+    return out / neighbor_num + conv.bias
+
+
+@pytest.mark.parametrize("grad", [False, True])
+def test_kpconv_equals_the_reference_formula(grad):
+    g = torch.Generator().manual_seed(0)
+    s_points = torch.rand(5000, 3, generator=g)
+    q_points = s_points[::3].clone()
+    d = torch.cdist(q_points, s_points)
+    dist, idx = d.topk(20, dim=1, largest=False)
+    idx[dist > 0.06] = len(s_points)  # padded beyond the radius, as the pyramid pads
+    conv = KPConv(8, 16, kernel_size=15, radius=0.06, sigma=0.05)
+    feats = torch.relu(torch.randn(5000, 8, generator=g))
+    feats[::7] = 0.0  # rows whose features sum to 0 are not counted as neighbours
+    with torch.set_grad_enabled(grad):
+        ours = conv(feats, q_points, s_points, idx)
+    ref = reference_kpconv(conv, feats, q_points, s_points, idx)
+    torch.testing.assert_close(ours, ref, rtol=1e-4, atol=1e-5)
