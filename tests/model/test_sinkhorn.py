@@ -30,20 +30,32 @@ def test_fast_path_equals_log_domain(iterations):
     assert torch.allclose(fast[valid], slow[valid], rtol=1e-4, atol=2e-4)
 
 
+def plain_iteration(kernel, kernel_t, mu, nu, iterations):
+    tiny = torch.finfo(kernel.dtype).tiny
+    a, b = torch.ones_like(mu), torch.ones_like(nu)
+    for _ in range(iterations):
+        a = mu / torch.bmm(b.unsqueeze(1), kernel_t).squeeze(1).clamp(min=tiny)
+        b = nu / torch.bmm(a.unsqueeze(1), kernel).squeeze(1).clamp(min=tiny)
+    return a, b
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("iterations", [100, 40, 7])
-def test_converged_patches_set_aside_change_nothing(iterations):
-    """Setting converged patches aside gives exactly the scaling vectors of every round on every patch."""
+def test_settled_patches_set_aside_change_nothing(iterations, dtype):
+    """Setting settled patches aside gives the plan (log a_i + log b_j) of every round on every patch, also in
+    float64 with marginals that balance only to float32 round-off (a and b then drift by reciprocal factors)."""
     ot = LearnableLogOptimalTransport(iterations)
     scores, rows, cols = random_patches(1, b=60)
-    kernel = torch.exp(scores - scores.amax((1, 2), keepdim=True)) * rows[:, :, None] * cols[:, None, :]
+    kernel = (torch.exp(scores - scores.amax((1, 2), keepdim=True)) * rows[:, :, None] * cols[:, None, :]).to(dtype)
     kernel_t = kernel.transpose(1, 2).contiguous()
-    mu = torch.rand(60, 24, generator=torch.Generator().manual_seed(2)) + 0.1
-    nu = torch.rand(60, 20, generator=torch.Generator().manual_seed(3)) + 0.1
+    g = torch.Generator().manual_seed(2)
+    mu = (torch.rand(60, 24, generator=g) + 0.1) * rows
+    nu = (torch.rand(60, 20, generator=g) + 0.1) * cols
+    mu, nu = mu / mu.sum(1, keepdim=True), nu / nu.sum(1, keepdim=True)  # balanced in float32 only
+    mu, nu = mu.to(dtype), nu.to(dtype)
     a, b = ot._scale(kernel, kernel_t, mu, nu)
-    tiny = torch.finfo(kernel.dtype).tiny
-    a_ref, b_ref = torch.ones_like(mu), torch.ones_like(nu)
-    for _ in range(iterations):
-        a_ref = mu / torch.bmm(b_ref.unsqueeze(1), kernel_t).squeeze(1).clamp(min=tiny)
-        b_ref = nu / torch.bmm(a_ref.unsqueeze(1), kernel).squeeze(1).clamp(min=tiny)
-    torch.testing.assert_close(a, a_ref, rtol=1e-6, atol=0)
-    torch.testing.assert_close(b, b_ref, rtol=1e-6, atol=0)
+    a_ref, b_ref = plain_iteration(kernel, kernel_t, mu, nu, iterations)
+    valid = rows[:, :, None] & cols[:, None, :]
+    plan = (torch.log(a)[:, :, None] + torch.log(b)[:, None, :])[valid]
+    plan_ref = (torch.log(a_ref)[:, :, None] + torch.log(b_ref)[:, None, :])[valid]
+    torch.testing.assert_close(plan, plan_ref, rtol=0, atol=1e-6 if dtype == torch.float32 else 1e-7)

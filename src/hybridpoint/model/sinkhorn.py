@@ -13,7 +13,15 @@ import torch
 import torch.nn as nn
 
 _INF = 1e12
-_CHECK_EVERY = 10  # rounds between fixed-point checks of the exponential-domain iteration
+_CHECK_EVERY = 10  # rounds between the convergence checks of the exponential-domain iteration
+_SETTLED = 1e-8  # bound on the remaining log-domain change of a patch's plan that counts as settled
+
+
+def _log_spread(b: torch.Tensor, previous: torch.Tensor) -> torch.Tensor:
+    """max - min over the positive entries of log(b / previous): (B, M), (B, M) -> (B,) (-inf when none)."""
+    valid = (b > 0) & (previous > 0)
+    ratio = torch.log(b) - torch.log(previous)
+    return ratio.masked_fill(~valid, -torch.inf).amax(1) - ratio.masked_fill(~valid, torch.inf).amin(1)
 
 
 class LearnableLogOptimalTransport(nn.Module):
@@ -73,13 +81,15 @@ class LearnableLogOptimalTransport(nn.Module):
         masked = scores.masked_fill(pad_mask, -torch.inf)
         r = masked.amax(dim=2, keepdim=True)
         r = torch.where(torch.isfinite(r), r, torch.zeros_like(r))
-        c = (masked - r).amax(dim=1, keepdim=True)
+        shifted = masked - r
+        c = shifted.amax(dim=1, keepdim=True)
         c = torch.where(torch.isfinite(c), c, torch.zeros_like(c))
-        shifted = masked - r - c
+        shifted.sub_(c)
         # float32 while every valid entry stays a normal number (> e^-80), else float64.
         low = shifted.masked_fill(pad_mask, 0.0).amin()
         dtype = torch.float32 if float(low) > -80.0 else torch.float64
-        kernel = torch.exp(shifted.to(dtype))  # masked entries: exp(-inf) = 0
+        shifted = shifted.to(dtype)
+        kernel = torch.exp(shifted)  # masked entries: exp(-inf) = 0
         kernel_t = kernel.transpose(1, 2).contiguous()
         mu, nu = torch.exp(log_mu.to(dtype)), torch.exp(log_nu.to(dtype))
         # Products of a tiny scaling and a tiny kernel entry underflow to subnormals, which are ~20x slower on x86
@@ -90,20 +100,24 @@ class LearnableLogOptimalTransport(nn.Module):
         finally:
             if flushed:
                 torch.set_flush_denormal(False)
-        out = shifted.double() + torch.log(a.double()).unsqueeze(2) + torch.log(b.double()).unsqueeze(1)
-        out = out.masked_fill(pad_mask | ~torch.isfinite(out), -_INF)
-        return out.to(scores.dtype)
+        out = shifted.double() if dtype != torch.float64 else shifted
+        out = out.add_(torch.log(a.double()).unsqueeze(2)).add_(torch.log(b.double()).unsqueeze(1))
+        # Masked entries are -inf (or nan) here, as is anything that underflowed.
+        return torch.nan_to_num_(out, nan=-_INF, posinf=-_INF, neginf=-_INF).to(scores.dtype)
 
     def _scale(self, kernel: torch.Tensor, kernel_t: torch.Tensor, mu: torch.Tensor,
                nu: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """The Sinkhorn scaling vectors after ``num_iterations`` rounds: (B, N, M), (B, M, N), (B, N), (B, M) ->
-        (B, N), (B, M).
+        """The Sinkhorn scaling vectors after ``num_iterations`` rounds, up to a common factor per patch:
+        (B, N, M), (B, M, N), (B, N), (B, M) -> (B, N), (B, M). Only ``a_i * b_j`` (the plan) is defined.
 
-        Most patches reach a fixed point in float arithmetic long before the last round: once a round leaves
-        ``b`` bitwise unchanged, every later round reproduces the same ``a`` and ``b``. Such patches are set
-        aside every few rounds and the rest iterate on, so the result is that of all rounds at a fraction of the
-        cost (the (B, N, M) kernels stream from memory on every round). Row-vector products (1, K) x (K, K) are
-        several times faster than matrix-vector bmm on CPU.
+        Most patches settle long before the last round, and are then set aside every few rounds while the rest
+        iterate on (the (B, N, M) kernels stream from memory on every round). A patch is settled when a round
+        leaves ``b`` bitwise unchanged (every later round repeats it exactly), or changes it only by a common
+        factor up to a spread ``d`` of log-ratios with ``d * rounds_left <= _SETTLED``. The second case is the
+        float64 one: marginals that balance only to float32 round-off make ``a`` and ``b`` drift by reciprocal
+        factors every round while the plan stays put. Sinkhorn contracts that spread (the Hilbert projective
+        metric) from round to round, so the plan differs from the last round's by at most ``2 * _SETTLED`` in
+        the log domain. Row-vector products (1, K) x (K, K) are several times faster than matrix-vector bmm.
         """
         tiny = torch.finfo(kernel.dtype).tiny
         a_out, b_out = torch.ones_like(mu), torch.ones_like(nu)
@@ -114,7 +128,7 @@ class LearnableLogOptimalTransport(nn.Module):
             a = mu / torch.bmm(b.unsqueeze(1), kernel_t).squeeze(1).clamp(min=tiny)
             b = nu / torch.bmm(a.unsqueeze(1), kernel).squeeze(1).clamp(min=tiny)
             if step % _CHECK_EVERY == 0 and step < self.num_iterations:
-                fixed = (b == previous).all(1)
+                fixed = (b == previous).all(1) | (_log_spread(b, previous) * (self.num_iterations - step) <= _SETTLED)
                 if bool(fixed.any()):
                     done = active[fixed]
                     a_out[done], b_out[done] = a[fixed], b[fixed]
