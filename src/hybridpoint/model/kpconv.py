@@ -170,6 +170,13 @@ class KPConv(nn.Module):
         return out
 
 
+def _leaky_relu(x: torch.Tensor) -> torch.Tensor:
+    """LeakyReLU(0.1), in place at inference (every caller passes a fresh tensor)."""
+    if torch.is_grad_enabled():
+        return nn.functional.leaky_relu(x, 0.1)
+    return nn.functional.leaky_relu_(x, 0.1)
+
+
 class GroupNorm(nn.Module):
     """GroupNorm over the points of the stacked batch (ref and src together, as the reference)."""
 
@@ -205,7 +212,7 @@ class UnaryBlock(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         x = self.norm(self.mlp(x))
-        return nn.functional.leaky_relu(x, 0.1) if self.has_relu else x
+        return _leaky_relu(x) if self.has_relu else x
 
 
 class LastUnaryBlock(nn.Module):
@@ -230,7 +237,7 @@ class ConvBlock(nn.Module):
 
     def forward(self, s_feats, q_points, s_points, neighbor_indices):
         x = self.norm(self.KPConv(s_feats, q_points, s_points, neighbor_indices))
-        return nn.functional.leaky_relu(x, 0.1)
+        return _leaky_relu(x)
 
 
 class ResidualBlock(nn.Module):
@@ -253,10 +260,11 @@ class ResidualBlock(nn.Module):
     def forward(self, s_feats, q_points, s_points, neighbor_indices):
         x = self.unary1(s_feats)
         x = self.KPConv(x, q_points, s_points, neighbor_indices)
-        x = nn.functional.leaky_relu(self.norm_conv(x), 0.1)
+        x = _leaky_relu(self.norm_conv(x))
         x = self.unary2(x)
         shortcut = maxpool(s_feats, neighbor_indices) if self.strided else s_feats
-        return nn.functional.leaky_relu(x + self.unary_shortcut(shortcut), 0.1)
+        shortcut = self.unary_shortcut(shortcut)
+        return _leaky_relu(x + shortcut if torch.is_grad_enabled() else x.add_(shortcut))
 
 
 def maxpool(x: torch.Tensor, neighbor_indices: torch.Tensor) -> torch.Tensor:
