@@ -83,40 +83,42 @@ class GeometricStructureEmbedding(nn.Module):
         d_flat, a_flat = d_idx.reshape(-1), a_idx.reshape(-1, a_idx.shape[3])
         out_flat = out.view(-1, out.shape[-1])
         for r in range(0, d_flat.shape[0], EMBED_CHUNK):
-            out_flat[r:r + EMBED_CHUNK] = self._embed(project_d, project_a, d_flat[r:r + EMBED_CHUNK],
-                                                      a_flat[r:r + EMBED_CHUNK], inplace=True)
+            self._embed(project_d, project_a, d_flat[r:r + EMBED_CHUNK], a_flat[r:r + EMBED_CHUNK], inplace=True,
+                        out=out_flat[r:r + EMBED_CHUNK])
         return out
 
     def _embed(self, project_d: Callable, project_a: Callable | None, d_idx: torch.Tensor, a_idx: torch.Tensor,
-               inplace: bool) -> torch.Tensor:
-        """Distance indices (...), angle indices (..., k) -> (..., hidden)."""
-        emb = project_d(d_idx)
+               inplace: bool, out: torch.Tensor | None = None) -> torch.Tensor:
+        """Distance indices (...), angle indices (..., k) -> (..., hidden), written into ``out`` if given."""
+        emb = project_d(d_idx, out)
         emb = emb.add_(self.proj_d.bias) if inplace else emb + self.proj_d.bias
         if project_a is None:  # a single node has no angle anchor
             return emb
         if self.reduction_a == "max":
             # max_k (x_k + b) = max_k x_k + b exactly, so the bias is added once after the running max.
             a_emb = project_a(a_idx[..., 0])
+            scratch = torch.empty_like(a_emb) if inplace else None
             for k in range(1, a_idx.shape[-1]):
-                x = project_a(a_idx[..., k])
+                x = project_a(a_idx[..., k], scratch)
                 a_emb = torch.maximum(a_emb, x, out=a_emb) if inplace else torch.maximum(a_emb, x)
             a_emb = a_emb.add_(self.proj_a.bias) if inplace else a_emb + self.proj_a.bias
         else:
             a_emb = (project_a(a_idx) + self.proj_a.bias).mean(dim=-2)
         return emb.add_(a_emb) if inplace else emb + a_emb
 
-    def _projector(self, linear: nn.Linear, indices: torch.Tensor) -> Callable[[torch.Tensor], torch.Tensor]:
-        """A function ``x (...) -> linear.weight @ embedding(x) (..., D)`` (no bias) for indices in the range of
-        ``indices``. The embedding is ``[sin ω0 x, cos ω0 x, sin ω1 x, ...]``, so the product splits into a sine
-        and a cosine part, without building the interleaved tensor.
+    def _projector(self, linear: nn.Linear, indices: torch.Tensor) -> Callable[..., torch.Tensor]:
+        """A function ``x (...), out=None -> linear.weight @ embedding(x) (..., D)`` (no bias; written into
+        ``out`` if given) for indices in the range of ``indices``. The embedding is ``[sin ω0 x, cos ω0 x, sin ω1
+        x, ...]``, so the product splits into a sine and a cosine part, without building the interleaved tensor.
 
         At inference, when there are many more indices than table rows, the projection (a smooth function of
         the scalar index, frequencies ω ≤ 1) is tabulated every ``LUT_STEP`` and interpolated linearly: error
         ≤ LUT_STEP² / 8 · max|f''| ≈ 1e-6, for a fraction of the matrix products."""
         div_term = self.embedding.div_term
 
-        def exact(x: torch.Tensor) -> torch.Tensor:
-            return _exact_projection(linear, x.reshape(-1), div_term).reshape(*x.shape, -1)
+        def exact(x: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
+            result = _exact_projection(linear, x.reshape(-1), div_term).reshape(*x.shape, -1)
+            return result if out is None else out.copy_(result)
 
         if torch.is_grad_enabled() or indices.numel() == 0:
             return exact
@@ -128,13 +130,13 @@ class GeometricStructureEmbedding(nn.Module):
         table = _exact_projection(linear, torch.arange(rows, device=indices.device, dtype=indices.dtype) * LUT_STEP,
                                   div_term)
 
-        def interpolated(x: torch.Tensor) -> torch.Tensor:
+        def interpolated(x: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
             pos = x.reshape(-1) * (1.0 / LUT_STEP)
             i0 = pos.floor()
             t = (pos - i0).unsqueeze(1)
             i0 = i0.long()
-            out = table.index_select(0, i0).lerp_(table.index_select(0, i0 + 1), t)
-            return out.reshape(*x.shape, -1)
+            low = torch.index_select(table, 0, i0, out=out.view(-1, table.shape[1]) if out is not None else None)
+            return low.lerp_(table.index_select(0, i0 + 1), t).view(*x.shape, -1)
 
         return interpolated
 
