@@ -13,12 +13,12 @@ is below ``rmse_threshold ** 2``. Recall, RRE and RTE are averaged per scene, th
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 from typing import Literal, NamedTuple, Sequence
 
 import numpy as np
 
+from ..data.io import atomic_write
 from ..errors import FileFormatError
 from ..registration.metrics import registration_error_3dmatch, relative_rotation_error, relative_translation_error
 
@@ -101,15 +101,8 @@ def write_log(path: str | os.PathLike, entries: Sequence[LogEntry | tuple], styl
     path = Path(path)
     text = _format_log(entries, style)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        os.chmod(tmp, 0o644)  # mkstemp creates 0600 files
-        with os.fdopen(fd, "w", newline="\n") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_write(path, "w") as f:
+        f.write(text)
 
 
 def _est_log_path(est_dir: Path, scene: str) -> Path | None:

@@ -8,8 +8,6 @@ so a checkpoint carries its architecture and neighbour limits.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 
 import torch
@@ -100,7 +98,9 @@ def load_state_dict_strict(model: HybridPoint, state: dict[str, torch.Tensor], s
 
 def save_checkpoint(model: HybridPoint, path: str | Path, half: bool = False, extra: dict | None = None) -> Path:
     """Write our safetensors checkpoint (config embedded) atomically. ``half`` stores floats as fp16."""
-    from safetensors.torch import save_file
+    from safetensors.torch import save
+
+    from ..data.io import atomic_write
 
     path = Path(path)
     state = {k: (v.half() if half and v.is_floating_point() else v).detach().cpu().contiguous()
@@ -109,17 +109,8 @@ def save_checkpoint(model: HybridPoint, path: str | Path, half: bool = False, ex
     if extra:
         meta.update({k: json.dumps(v) for k, v in extra.items()})
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp's 0600 would make shipped or shared weights unreadable to others
-        save_file(state, tmp, metadata=meta)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_write(path, "wb") as f:
+        f.write(save(state, metadata=meta))
     return path
 
 

@@ -23,11 +23,11 @@ from hybridpoint.visualization.plots import (
     apply_transform,
     as_points,
     as_transform,
-    atomic_write,
     correspondence_arrays,
     split_nodes,
     subsample,
     subsample_lines,
+    write_output,
 )
 
 NON_SALIENT_NODE_COLOR = "#7a1fd0"  # purple: stands out on both the gold and the blue cloud
@@ -151,9 +151,9 @@ def write_html(
         updatemenus=[dict(type="buttons", direction="right", buttons=buttons, x=0.0, y=1.0,
                           xanchor="left", yanchor="top", showactive=True)],
     )
-    return atomic_write(path, lambda tmp: fig.write_html(
-        tmp, include_plotlyjs=True, full_html=True, config={"displaylogo": False}, auto_open=False,
-        default_width="100%", default_height="96vh"))
+    return write_output(path, lambda f: fig.write_html(
+        f, include_plotlyjs=True, full_html=True, config={"displaylogo": False}, auto_open=False,
+        default_width="100%", default_height="96vh"), mode="w")
 
 
 __all__ = ["write_html"]

@@ -13,9 +13,9 @@ from __future__ import annotations
 import csv
 import json
 import os
-import uuid
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
+from typing import IO
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -23,6 +23,7 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from mpl_toolkits.mplot3d.art3d import Line3DCollection
 
+from hybridpoint.data.io import atomic_write
 from hybridpoint.errors import FileFormatError, PointCloudError
 
 REF_COLOR = "#f0a000"  # gold/orange
@@ -119,24 +120,17 @@ def _output_path(path: PathLike) -> Path:
     return out
 
 
-def atomic_write(path: PathLike, write) -> Path:
-    """Call ``write(tmp_path)`` on a temp file in the target's folder, then ``os.replace`` it into place."""
+def write_output(path: PathLike, write: Callable[[IO], object], mode: str = "wb") -> Path:
+    """``write(f)`` into a file that atomically replaces ``path`` (parent folders are created)."""
     out = _output_path(path)
-    tmp = str(out.parent / f".{out.name}.{uuid.uuid4().hex}.tmp")
-    # os.open with 0o666 (not mkstemp's 0o600) so the final file gets the usual umask-based permissions
-    os.close(os.open(tmp, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o666))
-    try:
-        write(tmp)
-        os.replace(tmp, out)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_write(out, mode) as f:
+        write(f)
     return out
 
 
 def _save(fig: Figure, path: PathLike) -> Path:
     FigureCanvasAgg(fig)
-    return atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", dpi=DPI))
+    return write_output(path, lambda f: fig.savefig(f, format="png", dpi=DPI))
 
 
 # ----------------------------------------------------------------------------- 3D axes
