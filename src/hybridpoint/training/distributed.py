@@ -164,6 +164,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--checkpoint-every", type=int, default=None, help="steps between checkpoints")
     parser.add_argument("--resume", action="store_true")
+    parser.add_argument("--init", default=None, metavar="WEIGHTS",
+                        help="start from these weights (ours or official) with a fresh optimiser and schedule, "
+                             "e.g. after changing the augmentation; ignored with --resume")
     parser.add_argument("--deterministic", action="store_true")
     parser.add_argument("--seed", type=int, default=None)
     parser.add_argument("--device", default=None, help="cpu to force gloo on a CUDA machine")
@@ -173,7 +176,7 @@ def main(argv: Sequence[str] | None = None) -> None:
 
     from ..config import get_config
     from ..data.datasets import KittiDataset, PairsCSVDataset, ThreeDMatchDataset
-    from ..model.checkpoint import create_model
+    from ..model.checkpoint import create_model, load_state_dict_strict, read_state_dict
     from .trainer import Trainer
 
     ctx = setup(device=args.device)
@@ -196,7 +199,13 @@ def main(argv: Sequence[str] | None = None) -> None:
             train, val = training_sets(args.dataset.split("-")[1], args.root, args.num_pairs, cfg,
                                        pair_distance=args.pair_distance)
         seed = cfg.train.seed if args.seed is None else args.seed
-        trainer = Trainer(cfg, create_model(cfg, seed), train, val, out_dir=args.out, device=ctx.device,
+        model = create_model(cfg, seed)
+        if args.init and not args.resume:
+            state, embedded = read_state_dict(args.init)
+            load_state_dict_strict(model, state, source=str(args.init))
+            if embedded is not None and embedded.pyramid.neighbor_limits and not cfg.pyramid.neighbor_limits:
+                cfg.pyramid.neighbor_limits = list(embedded.pyramid.neighbor_limits)
+        trainer = Trainer(cfg, model, train, val, out_dir=args.out, device=ctx.device,
                           batch_size=args.batch_size, accumulation_steps=args.accumulation_steps, seed=seed,
                           deterministic=args.deterministic, checkpoint_every_steps=args.checkpoint_every,
                           num_workers=args.workers, max_epochs=args.epochs, max_steps=args.max_steps)
