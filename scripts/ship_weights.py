@@ -3,7 +3,7 @@
 Compares the checkpoint and the installed copy (fp32 by default; ``--half`` stores fp16) on the bundled sample
 pair and on held-out synthetic pairs (seed 9000): the largest difference of the estimated transforms and whether
 each pair's success agrees. fp16 moved one outdoor pair's transform by 0.3 m (an LGR tie flipping), so the shipped
-models are fp32: 1.7 MB (indoor) and 7.2 MB (outdoor).
+models are fp32: 3.4 MB (indoor) and 7.2 MB (outdoor).
 
 Usage: python scripts/ship_weights.py runs/indoor/last/model.safetensors indoor [--pairs 6] [--half]
 """
@@ -41,7 +41,7 @@ def main() -> None:
     extra = {"global_step": json.loads(meta.get("global_step", "null")),
              "trained_on": f"synthetic-{args.name} (hybridpoint.data.synthetic)"}
     full = hybridpoint.load_model(weights=args.checkpoint, device="cpu")
-    path = install_weights(args.checkpoint, args.name, half=args.half, extra=extra)
+    path = install_weights(full, args.name, half=args.half, extra=extra)
     half = hybridpoint.load_model(config=args.name, device="cpu")
     print(f"installed {path} ({path.stat().st_size / 2**20:.2f} MB, {'fp16' if args.half else 'fp32'}, step "
           f"{extra['global_step']}, {sum(q.numel() for q in half.parameters()):,} parameters)")

@@ -118,3 +118,22 @@ def test_a_street_into_the_indoor_model_is_refused_before_running_out_of_memory(
     big = np.concatenate([ref + [dx, 0, 0] for dx in (0, 150, 300)])  # ~450 m of street
     with pytest.raises(PointCloudError, match=r"nodes .*outdoor model"):
         hybridpoint.register(src, big, indoor)
+
+
+@pytest.mark.parametrize("from_path", [False, True])
+def test_install_weights_round_trip(indoor, monkeypatch, tmp_path, from_path):
+    import torch
+
+    from hybridpoint.model.checkpoint import save_checkpoint
+
+    source = save_checkpoint(indoor, tmp_path / "trained.safetensors") if from_path else indoor
+    monkeypatch.setattr(w, "WEIGHTS_DIR", tmp_path / "weights")
+    monkeypatch.setattr(hybridpoint.api, "_shipped", {})
+    (tmp_path / "weights").mkdir()
+    path = w.install_weights(source, "indoor", extra={"global_step": 7})
+    assert path == tmp_path / "weights" / "indoor.safetensors" and path.stat().st_mode & 0o044 == 0o044
+    installed = hybridpoint.load_model(config="indoor", device="cpu")
+    for (key, a), b in zip(indoor.state_dict().items(), installed.state_dict().values()):
+        assert torch.equal(a, b), key
+    with pytest.raises(CheckpointError, match="unknown shipped model"):
+        w.install_weights(source, "attic")

@@ -8,9 +8,13 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from .config import Config, get_config
 from .errors import CheckpointError
+
+if TYPE_CHECKING:
+    from .model.hybridpoint import HybridPoint
 
 WEIGHTS_DIR = Path(__file__).parent / "weights"
 MODELS = {
@@ -46,14 +50,17 @@ def available_models() -> dict[str, bool]:
     return {name: (WEIGHTS_DIR / file).is_file() for name, file in MODELS.items()}
 
 
-def install_weights(checkpoint: str | Path, name: str, half: bool = False, extra: dict | None = None) -> Path:
-    """Copy a trained checkpoint (ours or official) into the package as the shipped model ``name``.
+def install_weights(checkpoint: "str | Path | HybridPoint", name: str, half: bool = False,
+                    extra: dict | None = None) -> Path:
+    """Copy a trained checkpoint (ours or official; a path or a loaded model) into the package as the shipped
+    model ``name``.
 
     ``half`` stores fp16 (loaded back as float32); the embedded config travels along. Returns the written path.
     """
     from .model.checkpoint import load_checkpoint, save_checkpoint
+    from .model.hybridpoint import HybridPoint
 
     if name not in MODELS:
         raise CheckpointError(f"unknown shipped model '{name}' (use {' or '.join(MODELS)})")
-    model = load_checkpoint(checkpoint)
+    model = checkpoint if isinstance(checkpoint, HybridPoint) else load_checkpoint(checkpoint)
     return save_checkpoint(model, WEIGHTS_DIR / MODELS[name], half=half, extra=extra)
