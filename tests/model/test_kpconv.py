@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
@@ -57,3 +58,30 @@ def test_kpconv_equals_the_reference_formula(grad):
         ours = conv(feats, q_points, s_points, idx)
     ref = reference_kpconv(conv, feats, q_points, s_points, idx)
     torch.testing.assert_close(ours, ref, rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("kernel_size", [15, 7])
+def test_kernel_dispositions_spread_over_the_sphere(kernel_size):
+    """KPConv's dispositions: a centre point and the others repelled onto a sphere of mean radius 0.66, evenly
+    (an attracting potential once collapsed them into two clusters)."""
+    from hybridpoint.model.kpconv import _disposition
+
+    kp = _disposition(kernel_size)
+    radii = np.linalg.norm(kp, axis=1)
+    assert radii[0] == 0 and np.allclose(radii[1:], 0.66, atol=0.03)
+    gaps = np.linalg.norm(kp[:, None] - kp[None], axis=-1) + np.eye(kernel_size) * 9
+    assert gaps.min() > (0.5 if kernel_size == 15 else 0.6)
+
+
+def test_shipped_base_disposition_is_the_computed_one():
+    from hybridpoint.model.kpconv import _DISPOSITIONS, _disposition
+
+    np.testing.assert_allclose(_DISPOSITIONS[15], _disposition(15), atol=1e-9)
+
+
+def test_fresh_kernels_are_rotated_jittered_copies_at_the_radius():
+    from hybridpoint.model.kpconv import random_kernel_points
+
+    kp = random_kernel_points(15, 0.1, np.random.default_rng(3)).astype(np.float64)
+    radii = np.linalg.norm(kp, axis=1)
+    assert radii[0] < 0.005 and np.allclose(radii[1:], 0.066, atol=0.006)

@@ -44,9 +44,11 @@ def kernel_point_disposition(kernel_size: int = 15, num_candidates: int = 100, s
     old_norms = np.zeros((num_candidates, kernel_size))
     norms = old_norms
     for _ in range(max_steps):
-        diff = kp[:, :, None, :] - kp[:, None, :, :]
+        diff = kp[:, :, None, :] - kp[:, None, :, :]  # p_i - p_j
         d2 = np.sum(diff**2, axis=-1, keepdims=True)
-        grads = np.sum(diff / (d2**1.5 + 1e-6), axis=2) + 10.0 * kp
+        # Gradient of the energy sum_{i<j} 1/|p_i - p_j| + 5 |p_i|² for each point: moving against it pushes the
+        # points apart (KPConv sums its (p_j - p_i) / d³ terms over axis 1, the same thing).
+        grads = -np.sum(diff / (d2**1.5 + 1e-6), axis=2) + 10.0 * kp
         norms = np.linalg.norm(grads, axis=-1)
         if np.max(np.abs(old_norms[:, 1:] - norms[:, 1:])) < thresh:
             break
@@ -76,12 +78,34 @@ def random_kernel_points(kernel_size: int, radius: float, rng: np.random.Generat
     return (points @ rot).astype(np.float32)
 
 
-_DISPOSITIONS: dict[int, np.ndarray] = {}
+def _disposition(kernel_size: int) -> np.ndarray:
+    return kernel_point_disposition(kernel_size, num_candidates=20, seed=0, max_steps=3000)
+
+
+# The base dispositions, computed once (as KPConv caches them in files): ``_disposition(15)``, which a test checks,
+# spares every model construction (checkpoint loading included) 0.7 s of optimisation.
+_DISPOSITIONS: dict[int, np.ndarray] = {15: np.array([
+    [0, 0, 0],
+    [-0.019419353059210279, 0.38443829182246408, -0.52864728816253848],
+    [0.35998643975820899, -0.5527117834060713, -0.043052634309015611],
+    [0.59332539170367116, -0.11162834722074018, 0.26914336246072196],
+    [-0.3421205263524803, 0.19902639789921006, 0.52941110687363446],
+    [0.46319061239762011, 0.46913540007441462, -0.047963680382260718],
+    [0.531185985100328, -0.00255786736841466, -0.39340723665251165],
+    [-0.07691651885097199, 0.6484994057216672, 0.10230556118546572],
+    [-0.22441293949186816, -0.61790201344547135, -0.069067225660843931],
+    [0.019419353225453646, -0.38443829074057045, 0.52864728892940571],
+    [0.059050287410494666, -0.29480773360350532, -0.58867267786541866],
+    [-0.54904830439324415, 0.35617208898650682, -0.092853377832095185],
+    [-0.48105652619917511, -0.11545001395464843, -0.4383947929833148],
+    [-0.57545915990189211, -0.24206332536741854, 0.21722375484098122],
+    [0.24227525873744196, 0.26428779130507457, 0.5553278398160354],
+])}
 
 
 def _base_disposition(kernel_size: int) -> np.ndarray:
     if kernel_size not in _DISPOSITIONS:
-        _DISPOSITIONS[kernel_size] = kernel_point_disposition(kernel_size, num_candidates=20, seed=0, max_steps=3000)
+        _DISPOSITIONS[kernel_size] = _disposition(kernel_size)
     return _DISPOSITIONS[kernel_size]
 
 
