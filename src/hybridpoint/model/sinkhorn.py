@@ -112,12 +112,12 @@ class LearnableLogOptimalTransport(nn.Module):
 
         Most patches settle long before the last round, and are then set aside every few rounds while the rest
         iterate on (the (B, N, M) kernels stream from memory on every round). A patch is settled when a round
-        leaves ``b`` bitwise unchanged (every later round repeats it exactly), or changes it only by a common
-        factor up to a spread ``d`` of log-ratios with ``d * rounds_left <= _SETTLED``. The second case is the
-        float64 one: marginals that balance only to float32 round-off make ``a`` and ``b`` drift by reciprocal
+        leaves ``b`` bitwise unchanged (every later round repeats it exactly), or, in float64, changes it only by a
+        common factor up to a spread ``d`` of log-ratios with ``d * rounds_left <= _SETTLED``. The float64 case
+        arises from marginals that balance only to float32 round-off: ``a`` and ``b`` then drift by reciprocal
         factors every round while the plan stays put. Sinkhorn contracts that spread (the Hilbert projective
-        metric) from round to round, so the plan differs from the last round's by at most ``2 * _SETTLED`` in
-        the log domain. Row-vector products (1, K) x (K, K) are several times faster than matrix-vector bmm.
+        metric) from round to round, so the plan differs from the last round's by at most ``2 * _SETTLED`` in the
+        log domain. Row-vector products (1, K) x (K, K) are several times faster than matrix-vector bmm.
         """
         tiny = torch.finfo(kernel.dtype).tiny
         a_out, b_out = torch.ones_like(mu), torch.ones_like(nu)
@@ -128,7 +128,9 @@ class LearnableLogOptimalTransport(nn.Module):
             a = mu / torch.bmm(b.unsqueeze(1), kernel_t).squeeze(1).clamp(min=tiny)
             b = nu / torch.bmm(a.unsqueeze(1), kernel).squeeze(1).clamp(min=tiny)
             if step % _CHECK_EVERY == 0 and step < self.num_iterations:
-                fixed = (b == previous).all(1) | (_log_spread(b, previous) * (self.num_iterations - step) <= _SETTLED)
+                fixed = (b == previous).all(1)
+                if b.dtype == torch.float64:  # float32 logs could not resolve the bound
+                    fixed |= _log_spread(b, previous) * (self.num_iterations - step) <= _SETTLED
                 if bool(fixed.any()):
                     done = active[fixed]
                     a_out[done], b_out[done] = a[fixed], b[fixed]
