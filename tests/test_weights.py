@@ -65,15 +65,17 @@ def test_default_model_registers_the_bundled_street_pair():
     result = hybridpoint.register(src, ref)  # no model: the shipped outdoor one, chosen from the extent
     assert result.success
     assert M.kitti_success(T_gt, result.transform, 5.0, 2.0)  # the KITTI criterion: RRE < 5°, RTE < 2 m
+    assert M.relative_translation_error(T_gt, result.transform) < 0.2  # and well inside it
     outdoor = hybridpoint.load_model(config="outdoor", device="cpu")
     np.testing.assert_array_equal(hybridpoint.register(src, ref, outdoor).transform, result.transform)
 
 
-def test_indoor_model_runs_on_the_room_pair(indoor):
-    src, ref, _ = sample_pair("room")
+def test_indoor_model_registers_the_room_pair(indoor):
+    src, ref, T_gt = sample_pair("room")
     result = hybridpoint.register(src, ref, indoor)
-    assert result.transform.shape == (4, 4) and np.all(np.isfinite(result.transform))
-    assert len(result.corr_scores) > 0
+    assert result.success and len(result.corr_scores) > 0
+    assert M.rmse_src(src, T_gt, result.transform) < 0.2  # the 3DMatch criterion
+    assert M.relative_rotation_error(T_gt, result.transform) < 5.0
 
 
 def test_cli_registers_the_bundled_pair_with_no_flags(tmp_path):
