@@ -392,7 +392,8 @@ def atomic_write(path: PathLike, mode: str = "wb") -> Iterator[IO[Any]]:
 
     The data goes to a temporary file in the same directory, is fsync'ed, then ``os.replace``'d over
     ``path``; on any error the temporary file is removed and an existing ``path`` is left untouched.
-    ``mode`` is ``"wb"`` or ``"w"`` (UTF-8 text, ``\n`` line ends). OS errors become :class:`FileFormatError` naming ``path``.
+    ``mode`` is ``"wb"`` or ``"w"`` (UTF-8 text, ``\n`` line ends). OS errors become :class:`FileFormatError`
+    naming ``path``.
     """
     if mode not in ("wb", "w"):
         raise ValueError(f"atomic_write mode must be 'wb' or 'w', got {mode!r}")

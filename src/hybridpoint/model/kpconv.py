@@ -136,7 +136,8 @@ class KPConv(nn.Module):
         self.kernel_points.copy_(torch.from_numpy(random_kernel_points(self.kernel_size, self.radius, rng)))
 
     def _distance_kernel(self) -> torch.Tensor:
-        """(7, K) matrix such that ``[x, y, z, x², y², z², 1] @ it`` is |p - k|² / sigma² for each kernel point k."""
+        """(7, K) matrix such that ``[x, y, z, x², y², z², 1] @ it`` is |p - k|² / sigma² for each kernel
+        point k."""
         kernel, inv = self.kernel_points, 1.0 / self.sigma**2
         return torch.cat([kernel.T * (-2.0 * inv), kernel.new_full((3, len(kernel)), inv),
                           kernel.pow(2).sum(-1, keepdim=True).T * inv], 0)

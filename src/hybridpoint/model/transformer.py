@@ -77,19 +77,21 @@ class GeometricStructureEmbedding(nn.Module):
         project_d = self._projector(self.proj_d, d_idx)
         project_a = self._projector(self.proj_a, a_idx) if a_idx.shape[3] else None
         if torch.is_grad_enabled():
-            return self._embed(project_d, project_a, d_idx, a_idx, inplace=False)
+            return self._embed(project_d, project_a, d_idx, a_idx)
         # Inference: row chunks, so the (B, N, N, hidden) result is the only large buffer (memory and cache).
         out = d_idx.new_empty(*d_idx.shape, self.proj_d.out_features)
         d_flat, a_flat = d_idx.reshape(-1), a_idx.reshape(-1, a_idx.shape[3])
         out_flat = out.view(-1, out.shape[-1])
         for r in range(0, d_flat.shape[0], EMBED_CHUNK):
-            self._embed(project_d, project_a, d_flat[r:r + EMBED_CHUNK], a_flat[r:r + EMBED_CHUNK], inplace=True,
+            self._embed(project_d, project_a, d_flat[r:r + EMBED_CHUNK], a_flat[r:r + EMBED_CHUNK],
                         out=out_flat[r:r + EMBED_CHUNK])
         return out
 
     def _embed(self, project_d: Callable, project_a: Callable | None, d_idx: torch.Tensor, a_idx: torch.Tensor,
-               inplace: bool, out: torch.Tensor | None = None) -> torch.Tensor:
-        """Distance indices (...), angle indices (..., k) -> (..., hidden), written into ``out`` if given."""
+               out: torch.Tensor | None = None) -> torch.Tensor:
+        """Distance indices (...), angle indices (..., k) -> (..., hidden). With ``out`` (inference) the result is
+        written there and every step runs in place; without it (autograd) nothing is modified in place."""
+        inplace = out is not None
         emb = project_d(d_idx, out)
         emb = emb.add_(self.proj_d.bias) if inplace else emb + self.proj_d.bias
         if project_a is None:  # a single node has no angle anchor
