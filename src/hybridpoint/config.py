@@ -141,6 +141,14 @@ class TrainConfig:
     batch_size: int = 1
     accumulation_steps: int = 1
     augmentation_rotation: float = 1.0  # full random Euler rotation of one cloud
+    # Axis-angle rotation instead of Euler angles (when set): a uniform random axis ("any") or the up axis plus a
+    # tilt of up to ``augmentation_tilt`` degrees ("z"), angle uniform in [0, max]; the max grows linearly from
+    # ``augmentation_angle_start`` over ``augmentation_angle_epochs`` epochs (a curriculum), then stays.
+    augmentation_max_angle: float | None = None
+    augmentation_angle_start: float | None = None
+    augmentation_angle_epochs: int = 0
+    augmentation_axis: str = "any"
+    augmentation_tilt: float = 0.0
     augmentation_noise: float = 0.005  # uniform noise of +-noise/2
     augmentation_min_scale: float = 1.0
     augmentation_max_scale: float = 1.0
@@ -285,10 +293,12 @@ def _presets() -> dict[str, Config]:
         name="indoor-small",
         backbone={"init_dim": 16, "output_dim": 64, "group_norm": 8},
         transformer={"input_dim": 256, "hidden_dim": 64, "output_dim": 64},
-        # No extra rotation augmentation (the synthetic pairs' own relative rotations, 5-60°, remain): with
-        # the reference's full random rotation, or even Euler angles in [0, 90°), the coarse loss stayed flat at
-        # 1.0 for hundreds of CPU steps, as KITTI's (trained without rotation) fell from the start.
-        train={"augmentation_rotation": 0.0},
+        # From scratch, the reference's full random rotation (or Euler angles in [0, 90°)) kept the coarse loss
+        # flat at 1.0 for hundreds of CPU steps. So the model is first trained without extra rotation (the
+        # synthetic pairs' own 5-60° remain), then warm-started with an axis-angle curriculum widening from 90°
+        # to any rotation over two epochs.
+        train={"augmentation_rotation": 0.0, "augmentation_max_angle": 180.0, "augmentation_angle_start": 90.0,
+               "augmentation_angle_epochs": 2},
     )
     presets["outdoor-small"] = presets["kitti"].replace(
         name="outdoor-small",

@@ -86,11 +86,35 @@ def random_subset(points: np.ndarray, limit: int | None, rng: np.random.Generato
     return points[rng.permutation(len(points))[:limit]]
 
 
+def max_rotation_angle(cfg: TrainConfig, epoch: int) -> float:
+    """The largest augmentation angle (degrees) of ``epoch`` under the axis-angle curriculum."""
+    final = float(cfg.augmentation_max_angle)
+    if cfg.augmentation_angle_start is None or cfg.augmentation_angle_epochs <= 0:
+        return final
+    start = float(cfg.augmentation_angle_start)
+    return min(final, start + (final - start) * epoch / cfg.augmentation_angle_epochs)
+
+
+def axis_angle_rotation(rng: np.random.Generator, cfg: TrainConfig, epoch: int) -> np.ndarray:
+    """A rotation about a random axis (or the up axis, tilted) by an angle uniform in [0, max]. (3, 3)."""
+    angle = np.deg2rad(rng.random() * max_rotation_angle(cfg, epoch))
+    if cfg.augmentation_axis == "z":
+        tilt = np.deg2rad(cfg.augmentation_tilt) * rng.random()
+        tilt_axis = np.array([np.cos(a := rng.random() * 2 * np.pi), np.sin(a), 0.0])
+        yaw = angle * (1.0 if rng.random() < 0.5 else -1.0)
+        return (Rotation.from_rotvec(tilt * tilt_axis) * Rotation.from_rotvec([0.0, 0.0, yaw])).as_matrix()
+    axis = rng.normal(size=3)
+    return Rotation.from_rotvec(angle * axis / np.linalg.norm(axis)).as_matrix()
+
+
 def _rotate_one_cloud(ref: np.ndarray, src: np.ndarray, R: np.ndarray, t: np.ndarray, rng: np.random.Generator,
-                      cfg: TrainConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+                      cfg: TrainConfig, epoch: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Rotate ref or src (probability 0.5 each) by a random rotation and keep ``ref = R @ src + t`` true."""
-    if cfg.augmentation_rotation > 0:
-        aug = random_rotation(rng, cfg.augmentation_rotation)
+    if cfg.augmentation_rotation > 0 or cfg.augmentation_max_angle is not None:
+        if cfg.augmentation_max_angle is not None:
+            aug = axis_angle_rotation(rng, cfg, epoch)
+        else:
+            aug = random_rotation(rng, cfg.augmentation_rotation)
         if rng.random() > 0.5:
             ref = ref @ aug.T
             R, t = aug @ R, aug @ t
@@ -101,21 +125,21 @@ def _rotate_one_cloud(ref: np.ndarray, src: np.ndarray, R: np.ndarray, t: np.nda
 
 
 def augment_rigid(ref: np.ndarray, src: np.ndarray, transform: np.ndarray, rng: np.random.Generator,
-                  cfg: TrainConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                  cfg: TrainConfig, epoch: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """GeoTransformer 3DMatch ``_augment_point_cloud``: rotate ONE cloud (ref or src, probability 0.5 each) by
     a random Euler rotation, then add uniform noise ``(rand - 0.5) * augmentation_noise`` to both.
 
     Args: ref (N, 3), src (M, 3) float64; transform (4, 4) src → ref. Returns the three updated (float64).
     """
     R, t = transform[:3, :3], transform[:3, 3]
-    ref, src, R, t = _rotate_one_cloud(ref, src, R, t, rng, cfg)
+    ref, src, R, t = _rotate_one_cloud(ref, src, R, t, rng, cfg, epoch)
     ref = ref + (rng.random(ref.shape) - 0.5) * cfg.augmentation_noise
     src = src + (rng.random(src.shape) - 0.5) * cfg.augmentation_noise
     return ref, src, _rigid(R, t)
 
 
 def augment_kitti(ref: np.ndarray, src: np.ndarray, transform: np.ndarray, rng: np.random.Generator,
-                  cfg: TrainConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                  cfg: TrainConfig, epoch: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """GeoTransformer KITTI ``_augment_point_cloud``: noise, optional one-cloud rotation, a common random scale
     in ``[min_scale, max_scale]`` and an independent uniform shift of ±``augmentation_shift`` per cloud.
 
@@ -124,7 +148,7 @@ def augment_kitti(ref: np.ndarray, src: np.ndarray, transform: np.ndarray, rng: 
     R, t = transform[:3, :3], transform[:3, 3]
     ref = ref + (rng.random(ref.shape) - 0.5) * cfg.augmentation_noise
     src = src + (rng.random(src.shape) - 0.5) * cfg.augmentation_noise
-    ref, src, R, t = _rotate_one_cloud(ref, src, R, t, rng, cfg)
+    ref, src, R, t = _rotate_one_cloud(ref, src, R, t, rng, cfg, epoch)
     scale = cfg.augmentation_min_scale + (cfg.augmentation_max_scale - cfg.augmentation_min_scale) * rng.random()
     ref, src, t = ref * scale, src * scale, t * scale
     ref_shift = rng.uniform(-cfg.augmentation_shift, cfg.augmentation_shift, 3)
@@ -147,6 +171,7 @@ class PairDataset(Dataset):
 
     augment: bool = False
     skip_bad: bool = True
+    epoch: int = 0
     seed: int = 0
     min_points: int = MIN_POINTS
     point_limit: int | None = None
@@ -163,6 +188,7 @@ class PairDataset(Dataset):
         if not -len(self) <= index < len(self):
             raise IndexError(f"pair index {index} out of range for {len(self)} pairs")
         index %= len(self)
+        self.epoch = int(epoch)  # read by the augmentation's curriculum; set per item, so workers agree
         try:
             return self.load(index, sample_rng(self.seed, epoch, index))
         except HybridPointError as exc:
@@ -274,7 +300,7 @@ class ThreeDMatchDataset(PairDataset):
         T = _checked_transform(self.metadata_path, index, _rigid(np.asarray(e["rotation"], dtype=np.float64),
                                                                 np.asarray(e["translation"], dtype=np.float64)))
         if self.augment:
-            ref, src, T = augment_rigid(ref, src, T, rng, self.config.train)
+            ref, src, T = augment_rigid(ref, src, T, rng, self.config.train, self.epoch)
         meta = {"dataset": "3dmatch", "split": self.split, "index": index, "ref_path": str(ref_path),
                 "src_path": str(src_path), "scene_name": e.get("scene_name"), "frag_id0": e.get("frag_id0"),
                 "frag_id1": e.get("frag_id1"), "overlap": float(e["overlap"]) if "overlap" in e else None}
@@ -314,7 +340,7 @@ class SyntheticDataset(PairDataset):
         if self.augment:
             ref, src = random_subset(ref, self.point_limit, rng), random_subset(src, self.point_limit, rng)
             augment = augment_kitti if self.kind == "outdoor" else augment_rigid
-            ref, src, T = augment(ref, src, T, rng, self.config.train)
+            ref, src, T = augment(ref, src, T, rng, self.config.train, self.epoch)
         meta = {"dataset": f"synthetic-{self.kind}", "index": index, "overlap": float(pair["overlap"])}
         return self._sample(ref, src, T, meta)
 
@@ -347,7 +373,7 @@ class KittiDataset(PairDataset):
         ref, src = self._points(ref_path, rng), self._points(src_path, rng)
         T = _checked_transform(self.metadata_path, index, np.asarray(e["transform"], dtype=np.float64))
         if self.augment:
-            ref, src, T = augment_kitti(ref, src, T, rng, self.config.train)
+            ref, src, T = augment_kitti(ref, src, T, rng, self.config.train, self.epoch)
         meta = {"dataset": "kitti", "index": index, "ref_path": str(ref_path), "src_path": str(src_path),
                 "seq_id": _plain(e.get("seq_id")), "frame0": _plain(e.get("frame0")), "frame1": _plain(e.get("frame1"))}
         return self._sample(ref, src, T, meta)
@@ -378,7 +404,7 @@ class PairsCSVDataset(PairDataset):
         if self.augment:
             if T is None:
                 raise FileFormatError(f"{self.csv_path}: row {index + 1} has no transform; training needs one")
-            ref, src, T = augment_rigid(ref, src, T, rng, self.config.train)
+            ref, src, T = augment_rigid(ref, src, T, rng, self.config.train, self.epoch)
         meta = {"dataset": "csv", "index": index, "ref_path": str(ref_path), "src_path": str(src_path)}
         return self._sample(ref, src, T, meta)
 
