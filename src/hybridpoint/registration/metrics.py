@@ -149,3 +149,27 @@ def kitti_success(T_gt: ArrayLike, T_est: ArrayLike, rre_threshold: float = 5.0,
     """KITTI registration success: RRE < 5° and RTE < 2 m (``EvalConfig.rre_threshold / rte_threshold``)."""
     rre, rte = isotropic_transform_error(T_gt, T_est)
     return bool(rre < rre_threshold and rte < rte_threshold)
+
+
+def evaluate_registration(src_points: ArrayLike, ref_points: ArrayLike, max_correspondence_distance: float,
+                          T_ref_src: ArrayLike, ref_tree=None) -> tuple[float, float, np.ndarray]:
+    """Open3D's ``evaluate_registration(source, target, d, T)``: each src point mapped by ``T_ref_src`` is paired
+    with its nearest ref point if that is within ``d``.
+
+    Args:
+        src_points (M, 3), ref_points (N, 3); ref_tree: a ``scipy.spatial.cKDTree`` of ref_points to reuse.
+    Returns:
+        fitness (share of src points with a pair), inlier_rmse (RMSE of the pairs' distances, 0 if none) and the
+        (K, 2) int64 index pairs ``(src_index, ref_index)`` (Open3D's ``correspondence_set`` order).
+    """
+    from scipy.spatial import cKDTree
+
+    src = apply_transform(_f64(src_points), _f64(T_ref_src))
+    tree = ref_tree if ref_tree is not None else cKDTree(_f64(ref_points))
+    if len(src) == 0:
+        return 0.0, 0.0, np.zeros((0, 2), dtype=np.int64)
+    dist, idx = tree.query(src, k=1, distance_upper_bound=float(max_correspondence_distance))
+    hit = np.isfinite(dist)
+    pairs = np.stack([np.flatnonzero(hit), idx[hit]], axis=1).astype(np.int64)
+    rmse = float(np.sqrt(np.mean(dist[hit] ** 2))) if hit.any() else 0.0
+    return float(hit.mean()), rmse, pairs
