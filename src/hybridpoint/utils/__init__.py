@@ -1,0 +1,1 @@
+"""Small general-purpose helpers used across the package (files, safe unpickling)."""
