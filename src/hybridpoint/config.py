@@ -296,9 +296,9 @@ def _presets() -> dict[str, Config]:
         # From scratch, the reference's full random rotation (or Euler angles in [0, 90°)) kept the coarse loss
         # flat at 1.0 for hundreds of CPU steps. So the model is first trained without extra rotation (the
         # synthetic pairs' own 5-60° remain), then warm-started with an axis-angle curriculum widening from 90°
-        # to any rotation over two epochs.
+        # to any rotation after one epoch.
         train={"augmentation_rotation": 0.0, "augmentation_max_angle": 180.0, "augmentation_angle_start": 90.0,
-               "augmentation_angle_epochs": 2},
+               "augmentation_angle_epochs": 1},
     )
     presets["outdoor-small"] = presets["kitti"].replace(
         name="outdoor-small",
