@@ -44,7 +44,14 @@ class RegistrationResult:
         inlier_mask: (C,) bool, correspondences within the model's acceptance radius under ``transform``.
         fitness: share of correspondences within the acceptance radius under ``transform``.
         inlier_rmse: RMSE of those inlier residuals (m).
-        success: False when the pipeline could not estimate a transform (see ``message``).
+        success: whether the estimate passed the calibrated checks of
+            :mod:`hybridpoint.registration.confidence` (False also when no transform could be estimated).
+        confidence: 0-1, the calibrated probability-like score behind ``success``.
+        failure_reason / message: why ``success`` is False (empty when it is True).
+        diagnostics: the criterion's inputs (inlier_ratio, num_inliers, overlap, constraint).
+        num_hypotheses: network passes run (1 without rotation search); search_rotation: (3, 3) the rotation
+            of the source (about its centroid) under which the chosen estimate was found; search_log: one dict
+            per pass (its source rotation and angle, confidence, success and criterion inputs).
     """
 
     transform: np.ndarray
@@ -61,6 +68,15 @@ class RegistrationResult:
     inlier_rmse: float = 0.0
     success: bool = True
     message: str = ""
+    confidence: float = 0.0
+    diagnostics: dict[str, float] = field(default_factory=dict)
+    num_hypotheses: int = 1
+    search_rotation: np.ndarray = field(default_factory=lambda: np.eye(3))
+    search_log: list[dict] = field(default_factory=list)
+
+    @property
+    def failure_reason(self) -> str:
+        return self.message
 
     @property
     def T_ref_src(self) -> np.ndarray:
@@ -87,7 +103,10 @@ class RegistrationResult:
             "fitness": self.fitness,
             "inlier_rmse": self.inlier_rmse,
             "success": self.success,
-            "message": self.message,
+            "confidence": self.confidence,
+            "failure_reason": self.message,
+            "diagnostics": self.diagnostics,
+            "num_hypotheses": self.num_hypotheses,
             "timings": self.timings,
         }
 
@@ -207,7 +226,8 @@ def _check_nodes(node_counts: np.ndarray, cfg: Config) -> None:
 def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: str | torch.device | None = None,
              voxelize: bool | str = "auto", scale: float = 1.0, neighbor_limits: list[int] | None = None,
              num_correspondences: int | None = None, estimator: str = "lgr", ransac_iterations: int = 1000,
-             seed: int | None = 0) -> RegistrationResult:
+             seed: int | None = 0, rotation_search: bool | str = "auto",
+             search_space: str | None = None) -> RegistrationResult:
     """Register ``src`` onto ``ref``: the rigid transform that maps src into ref.
 
     Args:
@@ -222,17 +242,29 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
         num_correspondences: keep only the N highest-scoring correspondences for the returned set and for
             RANSAC (the paper evaluates with 1000).
         estimator: ``"lgr"`` (default) or ``"ransac"`` over the same correspondences.
+        rotation_search: ``"auto"`` (default): when the first pass is not confident, register rotated copies of
+            the source and keep the most confident result; ``"on"``: always try them all; ``"off"`` / False:
+            the paper's single pass (the reference's computation exactly).
+        search_space: ``"so3"`` (any rotation; default for indoor models) or ``"yaw"`` (about +z, for
+            gravity-aligned LiDAR; default for outdoor models, i.e. an input grid of 10 cm or more).
     Returns:
-        a RegistrationResult; ``success`` is False (transform = identity) when no correspondence was found.
+        a RegistrationResult; ``success`` / ``confidence`` / ``failure_reason`` say whether to trust it
+        (:mod:`hybridpoint.registration.confidence`).
     """
     from .data.pyramid import build_pyramid
+    from .registration.confidence import Assessor
+    from .registration import rotation_search as rs
 
+    mode = rs.normalize_mode(rotation_search)
     if model is None:
         src, ref = as_points(src, "src"), as_points(ref, "ref")  # read files once
         model = shipped_model(choose_model(src, ref, scale), device)
     if estimator not in ("lgr", "ransac"):
         raise ConfigError(f"unknown estimator '{estimator}' (use 'lgr' or 'ransac')")
     cfg = model.cfg
+    space = search_space or ("yaw" if cfg.pyramid.init_voxel_size >= 0.1 else "so3")
+    if space not in ("so3", "yaw"):
+        raise ConfigError(f"search_space must be 'so3' or 'yaw', got {search_space!r}")
     dev = next(model.parameters()).device
     timings: dict[str, float] = {}
     start = time.perf_counter()
@@ -250,33 +282,96 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
     _check_nodes(pyramid.lengths[-1], cfg)
     batch = pyramid.to_torch(dev)
     timings["preprocess"] = time.perf_counter() - start
+
+    run = lambda b: _estimate(model, b, timings, num_correspondences, estimator, ransac_iterations, seed)  # noqa
+    best = run(batch)
+    assessor = Assessor(ref_pts, src_pts, 2.0 * cfg.pyramid.init_voxel_size, cfg.fine.acceptance_radius)
+
+    def assess(e: _Estimate):
+        t0 = time.perf_counter()
+        verdict = assessor.assess(e.transform, e.ref_corr, e.src_corr, e.failed)
+        timings["assessment"] = timings.get("assessment", 0.0) + time.perf_counter() - t0
+        return verdict
+
+    best_verdict = assess(best)
+    log = [_log_entry(np.eye(3), best_verdict)]
+    if mode == "on" or (mode == "auto" and not best_verdict.success):
+        center = src_pts.astype(np.float64).mean(axis=0)
+        hypotheses = rs.so3_hypotheses(ref_pts, src_pts) if space == "so3" else rs.yaw_hypotheses()
+        for R in hypotheses:
+            M = rs.rotation_about(R, center)
+            estimate = run(rs.rotate_source(batch, R, center)).composed(M)
+            verdict = assess(estimate)
+            log.append(_log_entry(R, verdict))
+            if verdict.confidence > best_verdict.confidence:
+                best, best_verdict = estimate, verdict
+            if mode == "auto" and best_verdict.success:
+                break
+    return _result(best, best_verdict, log, timings, start, cfg, ref_off, src_off, scale)
+
+
+def _log_entry(R: np.ndarray, verdict) -> dict[str, Any]:
+    angle = float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0))))
+    return {"rotation": R.tolist(), "angle": angle, "confidence": verdict.confidence, "success": verdict.success,
+            **verdict.features}
+
+
+@dataclass
+class _Estimate:
+    """One pass of the network (model frame): transform src → ref, correspondences, raw outputs."""
+
+    transform: np.ndarray
+    ref_corr: np.ndarray
+    src_corr: np.ndarray
+    scores: np.ndarray
+    out: dict
+    failed: str
+    search_rotation: np.ndarray = field(default_factory=lambda: np.eye(4))
+
+    def composed(self, M: np.ndarray) -> "_Estimate":
+        """The estimate for the unrotated source when the network saw ``M @ src`` (M (4, 4) rigid)."""
+        M_inv = inverse_transform(M)
+        return _Estimate(self.transform @ M, self.ref_corr, _apply(self.src_corr, M_inv), self.scores, self.out,
+                         self.failed, M)
+
+
+def _estimate(model: HybridPoint, batch: dict, timings: dict, num_correspondences: int | None, estimator: str,
+              ransac_iterations: int, seed: int | None) -> _Estimate:
+    cfg = model.cfg
     with torch.inference_mode():
         out = model(batch, timings=timings)[0]
     # The point-to-node partition feeds the node matching: report it there.
     timings["coarse_matching"] = timings.get("coarse_matching", 0.0) + timings.pop("patches", 0.0)
-
     np_ = lambda x: x.detach().cpu().numpy().astype(np.float64)  # noqa: E731
     ref_corr, src_corr = np_(out["ref_corr_points"]), np_(out["src_corr_points"])
     scores = out["corr_scores"].detach().cpu().numpy()
     transform = np_(out["estimated_transform"])
-    message = out.get("failed", "")
+    failed = out.get("failed", "")
     if num_correspondences is not None and len(scores) > num_correspondences:
         top = np.argsort(-scores, kind="stable")[:num_correspondences]
         ref_corr, src_corr, scores = ref_corr[top], src_corr[top], scores[top]
-    if estimator == "ransac" and not message:
+    if estimator == "ransac" and not failed:
         from .registration.ransac import ransac_registration
 
         t0 = time.perf_counter()
         transform, _ = ransac_registration(ref_corr, src_corr, cfg.fine.acceptance_radius, ransac_iterations,
                                            seed=seed)
-        timings["ransac"] = time.perf_counter() - t0
+        timings["ransac"] = timings.get("ransac", 0.0) + time.perf_counter() - t0
     if not np.all(np.isfinite(transform)):
-        transform, message = np.eye(4), message or "non-finite transform"
+        transform, failed = np.eye(4), failed or "non-finite transform"
+    return _Estimate(transform, ref_corr, src_corr, scores, out, failed)
 
-    # Back to the input frames: undo the per-cloud offsets, then the scale.
-    transform = _unshift(transform, ref_off, src_off)
-    ref_corr, src_corr = ref_corr + ref_off, src_corr + src_off
-    ref_nodes, src_nodes = np_(out["ref_points_c"]) + ref_off, np_(out["src_points_c"]) + src_off
+
+def _result(best: _Estimate, verdict, log: list[dict],  timings: dict, start: float, cfg: Config, ref_off: np.ndarray,
+            src_off: np.ndarray, scale: float) -> RegistrationResult:
+    """The chosen estimate back in the input frames: undo the per-cloud offsets, then the scale."""
+    out = best.out
+    np_ = lambda x: x.detach().cpu().numpy().astype(np.float64)  # noqa: E731
+    M = best.search_rotation
+    transform = _unshift(best.transform, ref_off, src_off)
+    ref_corr, src_corr = best.ref_corr + ref_off, best.src_corr + src_off
+    ref_nodes = np_(out["ref_points_c"]) + ref_off
+    src_nodes = _apply(np_(out["src_points_c"]), inverse_transform(M)) + src_off
     if scale != 1.0:
         transform[:3, 3] /= scale
         ref_corr, src_corr, ref_nodes, src_nodes = (x / scale for x in (ref_corr, src_corr, ref_nodes, src_nodes))
@@ -284,10 +379,12 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
     node_corr = np.stack([out["ref_node_corr_indices"].cpu().numpy(), out["src_node_corr_indices"].cpu().numpy()], 1)
     timings["total"] = time.perf_counter() - start
     return RegistrationResult(
-        transform=transform, ref_corr_points=ref_corr, src_corr_points=src_corr, corr_scores=scores,
+        transform=transform, ref_corr_points=ref_corr, src_corr_points=src_corr, corr_scores=best.scores,
         ref_nodes=ref_nodes, src_nodes=src_nodes, node_corr=node_corr.astype(np.int64),
         num_salient=(int(out["ref_length_iss"]), int(out["src_length_iss"])), timings=timings,
-        inlier_mask=inliers, fitness=fitness, inlier_rmse=rmse, success=not message, message=message)
+        inlier_mask=inliers, fitness=fitness, inlier_rmse=rmse, success=verdict.success,
+        message=verdict.failure_reason, confidence=verdict.confidence, diagnostics=dict(verdict.features),
+        num_hypotheses=len(log), search_rotation=M[:3, :3].copy(), search_log=log)
 
 
 def _unshift(transform: np.ndarray, ref_off: np.ndarray, src_off: np.ndarray) -> np.ndarray:

@@ -1,0 +1,142 @@
+"""How far a registration can be trusted: ``confidence`` (0-1), ``success`` and a ``failure_reason``.
+
+The criterion looks only at the estimate and the two clouds (never at ground truth):
+
+- ``inlier_ratio``: share of the model's correspondences within the acceptance radius under the estimate;
+- ``num_inliers``: their number;
+- ``overlap``: share of (a fixed subset of) the source points with a reference point within ``distance``
+  (Open3D's fitness);
+- ``constraint``: how well the overlapping geometry pins down all six degrees of freedom: the smallest
+  eigenvalue over the largest of the point-to-plane Gauss-Newton matrix ``Σ J Jᵀ``, ``J = [(q - c)/L × n, n]``
+  over the overlapping pairs (normals from the reference). A plane, a line, a cylinder or a sphere leaves some
+  motion unconstrained and gives ~0, whatever the other numbers say.
+
+``confidence`` is a logistic function of these, fitted on synthetic positives and negatives
+(``benchmarks/calibrate_confidence.py``; coefficients in :data:`CALIBRATION`); ``success`` additionally
+requires every hard gate of :data:`GATES` to hold, so a degenerate pair is never a confident answer.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .procrustes import apply_transform
+
+# Hard gates (success needs all): below these an estimate is never called successful.
+GATES = {"num_inliers": 10, "constraint": 0.02, "overlap": 0.05}
+# Logistic model over the features (fitted by benchmarks/calibrate_confidence.py on synthetic pairs only).
+CALIBRATION = {
+    "bias": -6.0,
+    "weights": {"inlier_ratio": 8.0, "log_inliers": 0.8, "overlap": 6.0, "constraint": 10.0},
+    "threshold": 0.5,
+}
+MAX_CHECK_POINTS = 4096  # source points used for the overlap and constraint features
+NORMAL_NEIGHBORS = 12
+
+
+@dataclass
+class Assessment:
+    """The verdict on one estimate: ``features`` by name, ``confidence`` in [0, 1], ``success`` and, when it
+    failed, the first reason in plain words."""
+
+    confidence: float
+    success: bool
+    failure_reason: str
+    features: dict[str, float] = field(default_factory=dict)
+
+
+class Assessor:
+    """Scores estimates of one (ref, src) pair; the reference's KD-tree and normals are built once and shared by
+    every hypothesis of a rotation search.
+
+    Args:
+        ref_points (N, 3), src_points (M, 3): the clouds the model saw (metres).
+        distance: the overlap radius (m); acceptance_radius: the correspondence inlier radius (m).
+    """
+
+    def __init__(self, ref_points: np.ndarray, src_points: np.ndarray, distance: float, acceptance_radius: float,
+                 seed: int = 0):
+        self.ref = np.asarray(ref_points, dtype=np.float64)
+        src = np.asarray(src_points, dtype=np.float64)
+        if len(src) > MAX_CHECK_POINTS:
+            src = src[np.random.default_rng(seed).choice(len(src), MAX_CHECK_POINTS, replace=False)]
+        self.src = src
+        self.distance = float(distance)
+        self.acceptance_radius = float(acceptance_radius)
+        self.tree = cKDTree(self.ref)
+        self._normals: dict[int, np.ndarray] = {}
+
+    def features(self, transform: np.ndarray, ref_corr: np.ndarray, src_corr: np.ndarray) -> dict[str, float]:
+        """The criterion's inputs for ``transform`` (4, 4) src → ref and the (C, 3) correspondences."""
+        if len(ref_corr):
+            residuals = np.linalg.norm(ref_corr - apply_transform(src_corr, transform), axis=1)
+            inliers = int(np.count_nonzero(residuals < self.acceptance_radius))
+            ratio = inliers / len(ref_corr)
+        else:
+            inliers, ratio = 0, 0.0
+        moved = apply_transform(self.src, transform)
+        dist, idx = self.tree.query(moved, k=1, distance_upper_bound=self.distance)
+        hit = np.isfinite(dist)
+        return {"inlier_ratio": float(ratio), "num_inliers": float(inliers), "overlap": float(hit.mean()),
+                "constraint": self._constraint(idx[hit])}
+
+    def assess(self, transform: np.ndarray, ref_corr: np.ndarray, src_corr: np.ndarray,
+               failed: str = "") -> Assessment:
+        if failed or not np.all(np.isfinite(transform)):
+            return Assessment(0.0, False, failed or "non-finite transform")
+        f = self.features(transform, ref_corr, src_corr)
+        conf = confidence_from_features(f)
+        reason = failure_reason(f, conf)
+        return Assessment(conf, not reason, reason, f)
+
+    def _constraint(self, ref_idx: np.ndarray) -> float:
+        """Smallest / largest eigenvalue of the point-to-plane information matrix over the matched ref points."""
+        ref_idx = np.unique(ref_idx)
+        if len(ref_idx) < 6:
+            return 0.0
+        q = self.ref[ref_idx]
+        n = self._normals_of(ref_idx)
+        c = q.mean(axis=0)
+        length = np.sqrt(np.mean(np.sum((q - c) ** 2, axis=1))) or 1.0
+        J = np.concatenate([np.cross((q - c) / length, n), n], axis=1)  # (K, 6)
+        eig = np.linalg.eigvalsh(J.T @ J / len(J))  # ascending
+        return float(max(eig[0], 0.0) / eig[-1]) if eig[-1] > 0 else 0.0
+
+    def _normals_of(self, ref_idx: np.ndarray) -> np.ndarray:
+        missing = [int(i) for i in ref_idx if int(i) not in self._normals]
+        if missing:
+            k = min(NORMAL_NEIGHBORS, len(self.ref))
+            _, nbr = self.tree.query(self.ref[missing], k=k)
+            nb = self.ref[nbr.reshape(len(missing), k)]  # (K, k, 3)
+            nb = nb - nb.mean(axis=1, keepdims=True)
+            _, vecs = np.linalg.eigh(np.einsum("kni,knj->kij", nb, nb))  # (K, 3, 3), ascending eigenvalues
+            for i, normal in zip(missing, vecs[:, :, 0]):
+                self._normals[i] = normal
+        return np.stack([self._normals[int(i)] for i in ref_idx])
+
+
+def confidence_from_features(f: dict[str, float], calibration: dict | None = None) -> float:
+    """The logistic confidence in [0, 1]."""
+    cal = calibration or CALIBRATION
+    x = {"inlier_ratio": f["inlier_ratio"], "log_inliers": np.log1p(f["num_inliers"]), "overlap": f["overlap"],
+         "constraint": f["constraint"]}
+    z = cal["bias"] + sum(w * x[k] for k, w in cal["weights"].items())
+    return float(1.0 / (1.0 + np.exp(-z)))
+
+
+def failure_reason(f: dict[str, float], confidence: float, calibration: dict | None = None) -> str:
+    """Empty when the estimate passes every gate and the confidence threshold, else the first reason."""
+    cal = calibration or CALIBRATION
+    if f["num_inliers"] < GATES["num_inliers"]:
+        return f"only {int(f['num_inliers'])} correspondences agree with the estimate"
+    if f["overlap"] < GATES["overlap"]:
+        return f"the aligned clouds barely overlap ({f['overlap']:.1%} of the source points)"
+    if f["constraint"] < GATES["constraint"]:
+        return ("the overlapping geometry does not constrain every degree of freedom (a plane, a line or a "
+                f"sphere-like shape; constraint {f['constraint']:.3f})")
+    if confidence < cal["threshold"]:
+        return f"low confidence ({confidence:.2f})"
+    return ""
