@@ -294,7 +294,7 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
         return verdict
 
     best_verdict = assess(best)
-    log = [_log_entry(np.eye(3), best_verdict)]
+    log = [_log_entry(np.eye(3), best, best_verdict)]
     if mode == "on" or (mode == "auto" and not best_verdict.success):
         center = src_pts.astype(np.float64).mean(axis=0)
         hypotheses = rs.so3_hypotheses(ref_pts, src_pts) if space == "so3" else rs.yaw_hypotheses()
@@ -302,7 +302,7 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
             M = rs.rotation_about(R, center)
             estimate = run(rs.rotate_source(batch, R, center)).composed(M)
             verdict = assess(estimate)
-            log.append(_log_entry(R, verdict))
+            log.append(_log_entry(R, estimate, verdict))
             if verdict.confidence > best_verdict.confidence:
                 best, best_verdict = estimate, verdict
             if mode == "auto" and best_verdict.success:
@@ -310,10 +310,10 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
     return _result(best, best_verdict, log, timings, start, cfg, ref_off, src_off, scale)
 
 
-def _log_entry(R: np.ndarray, verdict) -> dict[str, Any]:
+def _log_entry(R: np.ndarray, estimate: _Estimate, verdict) -> dict[str, Any]:
     angle = float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0))))
-    return {"rotation": R.tolist(), "angle": angle, "confidence": verdict.confidence, "success": verdict.success,
-            **verdict.features}
+    return {"rotation": R.tolist(), "angle": angle, "transform": estimate.transform, "confidence": verdict.confidence,
+            "success": verdict.success, **verdict.features}
 
 
 @dataclass
@@ -375,6 +375,10 @@ def _result(best: _Estimate, verdict, log: list[dict],  timings: dict, start: fl
     if scale != 1.0:
         transform[:3, 3] /= scale
         ref_corr, src_corr, ref_nodes, src_nodes = (x / scale for x in (ref_corr, src_corr, ref_nodes, src_nodes))
+    for entry in log:  # each pass's transform in the input frames too
+        T = _unshift(entry["transform"], ref_off, src_off)
+        T[:3, 3] /= scale
+        entry["transform"] = T.tolist()
     inliers, fitness, rmse = _fitness(ref_corr, src_corr, transform, cfg.fine.acceptance_radius / scale)
     node_corr = np.stack([out["ref_node_corr_indices"].cpu().numpy(), out["src_node_corr_indices"].cpu().numpy()], 1)
     timings["total"] = time.perf_counter() - start

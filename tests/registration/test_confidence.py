@@ -1,0 +1,72 @@
+"""The success criterion: geometric features on shapes whose answer is known, and the gates."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from hybridpoint.registration.confidence import GATES, Assessor, confidence_from_features, failure_reason
+from tests.helpers import random_transform, room_cloud
+
+
+def _plane(n: int = 6000, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    return np.c_[rng.uniform(0, 3, (n, 2)), rng.normal(scale=0.002, size=n)]
+
+
+def _sphere(n: int = 6000, seed: int = 0) -> np.ndarray:
+    v = np.random.default_rng(seed).normal(size=(n, 3))
+    return v / np.linalg.norm(v, axis=1, keepdims=True)
+
+
+def _line(n: int = 3000, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    return np.c_[rng.uniform(0, 5, n), rng.normal(scale=0.003, size=(n, 2))]
+
+
+def _self_correspondences(points: np.ndarray, T: np.ndarray, k: int = 500):
+    """k exact correspondences of ``points`` (src) with their images under T (ref)."""
+    src = points[:k]
+    return src @ T[:3, :3].T + T[:3, 3], src
+
+
+@pytest.mark.parametrize("shape", [_plane, _sphere, _line])
+def test_degenerate_shapes_are_never_a_success(shape):
+    pts = shape()
+    T = np.eye(4)
+    assessor = Assessor(pts, pts, distance=0.05, acceptance_radius=0.1)
+    ref_corr, src_corr = _self_correspondences(pts, T)
+    verdict = assessor.assess(T, ref_corr, src_corr)
+    assert verdict.features["overlap"] > 0.95 and verdict.features["inlier_ratio"] == 1.0
+    assert verdict.features["constraint"] < GATES["constraint"] / 4
+    assert not verdict.success and "degree" in verdict.failure_reason
+
+
+def test_a_room_aligned_with_itself_is_constrained():
+    room = room_cloud(0)
+    T = random_transform(3, 40.0)
+    ref = room @ T[:3, :3].T + T[:3, 3]
+    assessor = Assessor(ref, room, distance=0.05, acceptance_radius=0.1)
+    ref_corr, src_corr = _self_correspondences(room[::7], T)
+    right = assessor.assess(T, ref_corr, src_corr)
+    assert right.features["constraint"] > 2 * GATES["constraint"] and right.features["overlap"] > 0.95
+    assert right.success and right.confidence > 0.9, right
+    wrong = assessor.assess(random_transform(4, 90.0) @ T, ref_corr, src_corr)
+    assert wrong.features["inlier_ratio"] < 0.2 and not wrong.success and wrong.confidence < right.confidence
+
+
+def test_failed_or_non_finite_estimates():
+    pts = room_cloud(0)[::5]
+    assessor = Assessor(pts, pts, 0.05, 0.1)
+    assert assessor.assess(np.eye(4), pts[:0], pts[:0], failed="no node correspondence").failure_reason == \
+        "no node correspondence"
+    bad = np.full((4, 4), np.nan)
+    assert not assessor.assess(bad, pts[:10], pts[:10]).success
+
+
+def test_confidence_is_monotone_in_each_feature():
+    base = {"inlier_ratio": 0.1, "num_inliers": 50.0, "overlap": 0.2, "constraint": 0.05}
+    c0 = confidence_from_features(base)
+    for key, bump in (("inlier_ratio", 0.2), ("num_inliers", 500.0), ("overlap", 0.3), ("constraint", 0.1)):
+        assert confidence_from_features({**base, key: base[key] + bump}) > c0
+    assert failure_reason({**base, "num_inliers": 3.0}, 0.99).startswith("only 3")
