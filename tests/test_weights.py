@@ -139,3 +139,23 @@ def test_install_weights_round_trip(indoor, monkeypatch, tmp_path, from_path):
         assert torch.equal(a, b), key
     with pytest.raises(CheckpointError, match="unknown shipped model"):
         w.install_weights(source, "attic")
+
+
+@pytest.mark.slow
+def test_rotation_search_recovers_a_street_turned_around():
+    """The outdoor model alone fails on a source turned 180° about the vertical; the default yaw search finds it
+    and says so; a single pass (``rotation_search=False``) that reports success must be right."""
+    src, ref, T_gt = sample_pair("street")
+    c = src.mean(axis=0)
+    turn = np.eye(4)
+    turn[:3, :3] = np.diag([-1.0, -1.0, 1.0])
+    turn[:3, 3] = c - turn[:3, :3] @ c
+    turned = src @ turn[:3, :3].T + turn[:3, 3]
+    T_gt_turned = T_gt @ np.linalg.inv(turn)
+    single = hybridpoint.register(turned, ref, rotation_search=False)
+    assert single.num_hypotheses == 1
+    if single.success:
+        assert M.kitti_success(T_gt_turned, single.transform, 5.0, 2.0)
+    searched = hybridpoint.register(turned, ref)
+    assert searched.success and searched.num_hypotheses > 1, searched.failure_reason
+    assert M.kitti_success(T_gt_turned, searched.transform, 5.0, 2.0)
