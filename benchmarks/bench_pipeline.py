@@ -62,7 +62,8 @@ def run_case(name: str, repeats: int, threads: int, device: str, allocator: str 
     records = []
     for _ in range(repeats + 1):  # the first run warms up
         start = time.perf_counter()
-        result = hybridpoint.register(src, ref, model, voxelize=False)
+        # One pass, as the reference (these random-weight models are never confident, so "auto" would search).
+        result = hybridpoint.register(src, ref, model, voxelize=False, rotation_search=False)
         if device.startswith("cuda"):
             torch.cuda.synchronize()
         result.timings["total"] = time.perf_counter() - start

@@ -54,8 +54,8 @@ def main() -> None:
         pairs.append((f"val{i}", pair["src_points"], pair["ref_points"], pair["transform"]))
     worst, agree = 0.0, 0
     for label, src, ref, T_gt in pairs:
-        a = hybridpoint.register(src, ref, full)
-        b = hybridpoint.register(src, ref, half)
+        a = hybridpoint.register(src, ref, full, rotation_search=False)
+        b = hybridpoint.register(src, ref, half, rotation_search=False)
         diff = float(np.abs(a.transform - b.transform).max())
         worst = max(worst, diff)
         ok = [bool(M.rmse_src(src, T_gt, r.transform) < 0.2) if args.name == "indoor"
