@@ -295,10 +295,9 @@ def _presets() -> dict[str, Config]:
         transformer={"input_dim": 256, "hidden_dim": 64, "output_dim": 64},
         # From scratch, the reference's full random rotation (or Euler angles in [0, 90°)) kept the coarse loss
         # flat at 1.0 for hundreds of CPU steps. So the model is first trained without extra rotation (the
-        # synthetic pairs' own 5-60° remain), then warm-started with an axis-angle curriculum widening from 90°
-        # to any rotation after one epoch.
-        train={"augmentation_rotation": 0.0, "augmentation_max_angle": 180.0, "augmentation_angle_start": 90.0,
-               "augmentation_angle_epochs": 1},
+        # synthetic pairs' own 5-60° remain), then warm-started with one cloud turned about a random axis by up
+        # to 90°: enough for the rotation search's cube grid (every rotation within 62° of one of its 24).
+        train={"augmentation_rotation": 0.0, "augmentation_max_angle": 90.0},
     )
     presets["outdoor-small"] = presets["kitti"].replace(
         name="outdoor-small",
