@@ -24,6 +24,7 @@ from hybridpoint.data.synthetic import (
     raycast,
 )
 from hybridpoint.data.synthetic.indoor import visible_from
+from hybridpoint.data.synthetic.negatives import INDOOR_CASES, OUTDOOR_CASES, negative_pairs
 from hybridpoint.data.synthetic.outdoor import render_scan
 from hybridpoint.data.synthetic.scenes import (
     apply_transform,
@@ -328,3 +329,85 @@ def test_export_kitti_round_trip(tmp_path):
     np.testing.assert_array_equal(np.load(tmp_path / e["pcd0"]), item["ref_points"])
     np.testing.assert_array_equal(np.load(tmp_path / e["pcd1"]), item["src_points"])
     np.testing.assert_array_equal(e["transform"], item["transform"])
+
+
+# -------------------------------------------------------------------------------------------- negatives
+
+
+@pytest.fixture(scope="module")
+def indoor_negatives():
+    return list(negative_pairs("indoor", len(INDOOR_CASES), seed=4, config=IndoorConfig(**SMALL)))
+
+
+@pytest.fixture(scope="module")
+def outdoor_negatives():
+    return list(negative_pairs("outdoor", len(OUTDOOR_CASES), seed=4, config=OutdoorConfig(**SMALL_OUT)))
+
+
+@pytest.mark.parametrize("which", ["indoor", "outdoor"])
+def test_negatives_every_case_once_with_valid_clouds(which, indoor_negatives, outdoor_negatives):
+    pairs, cases = (indoor_negatives, INDOOR_CASES) if which == "indoor" else (outdoor_negatives, OUTDOOR_CASES)
+    assert [p["case"] for p in pairs] == list(cases)
+    assert [p["name"] for p in pairs] == [f"{c}-{i:03d}" for i, c in enumerate(cases)]
+    for p in pairs:
+        for key in ("ref_points", "src_points"):
+            pts = p[key]
+            assert pts.dtype == np.float64 and pts.ndim == 2 and pts.shape[1] == 3 and len(pts) > 500, p["name"]
+            assert np.isfinite(pts).all()
+        assert (p["transform"] is None) == (p["case"] != "halves")
+
+
+def test_negatives_indoor_shapes_have_scan_density(indoor_negatives):
+    """The analytic shapes sit on ~2.5 cm spacing with 10-25k points (the lines: thin rods, fewer)."""
+    for p in indoor_negatives:
+        if p["case"] not in ("planes", "spheres"):
+            continue
+        for pts in (p["ref_points"], p["src_points"]):
+            assert 10000 <= len(pts) <= 25000, p["name"]
+            spacing = np.median(cKDTree(pts).query(pts, k=2)[0][:, 1])
+            assert 0.01 < spacing < 0.035, (p["name"], spacing)
+    planes = indoor_negatives[INDOOR_CASES.index("planes")]
+    assert len(planes["ref_points"]) < len(planes["src_points"])  # different sizes
+
+
+def test_negatives_outdoor_scans_are_lidar_like(outdoor_negatives):
+    for p in outdoor_negatives:
+        for pts in (p["ref_points"], p["src_points"]):
+            extent = pts.max(0) - pts.min(0)
+            assert extent[:2].max() > 30.0 and extent[2] < 20.0, p["name"]  # wide, flat, gravity-aligned
+            spacing = np.median(cKDTree(pts).query(pts, k=2)[0][:, 1])
+            assert 0.1 < spacing < 0.6, (p["name"], spacing)  # barycentres of the 0.3 m grid
+
+
+@pytest.mark.parametrize("which, gap", [("indoor", 0.3), ("outdoor", 3.0)])
+def test_negative_halves_do_not_overlap(which, gap, indoor_negatives, outdoor_negatives):
+    """Under their true placement the halves are at least the cut gap apart, yet adjacent (one scene)."""
+    pairs = indoor_negatives if which == "indoor" else outdoor_negatives
+    (p,) = [p for p in pairs if p["case"] == "halves"]
+    moved = apply_transform(p["src_points"], p["transform"])
+    d, _ = cKDTree(p["ref_points"]).query(moved)
+    assert d.min() >= gap - 1e-9
+    assert d.min() < gap + (0.2 if which == "indoor" else 2.0)
+    # and not trivially placed: the src half is in a frame of its own
+    assert np.abs(p["transform"] - np.eye(4)).max() > 0.1
+
+
+def test_negatives_deterministic_by_seed(indoor_negatives):
+    again = list(negative_pairs("indoor", len(INDOOR_CASES), seed=4, config=IndoorConfig(**SMALL)))
+    other = list(negative_pairs("indoor", 3, seed=5))
+    for a, b in zip(indoor_negatives, again):
+        assert a["name"] == b["name"]
+        assert np.array_equal(a["ref_points"], b["ref_points"]) and np.array_equal(a["src_points"], b["src_points"])
+    for a, c in zip(indoor_negatives, other):
+        assert a["ref_points"].shape != c["ref_points"].shape or not np.array_equal(a["ref_points"], c["ref_points"])
+    # pair i does not depend on how many are drawn
+    assert np.array_equal(list(negative_pairs("indoor", 1, seed=5))[0]["src_points"], other[0]["src_points"])
+
+
+def test_negatives_reject_bad_arguments():
+    with pytest.raises(ConfigError, match="kind"):
+        list(negative_pairs("forest", 1))
+    with pytest.raises(ConfigError, match=">= 0"):
+        list(negative_pairs("indoor", -1))
+    with pytest.raises(ConfigError, match="OutdoorConfig"):
+        list(negative_pairs("outdoor", 1, config=IndoorConfig()))
