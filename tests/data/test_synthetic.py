@@ -24,7 +24,7 @@ from hybridpoint.data.synthetic import (
     raycast,
 )
 from hybridpoint.data.synthetic.indoor import visible_from
-from hybridpoint.data.synthetic.negatives import INDOOR_CASES, OUTDOOR_CASES, negative_pairs
+from hybridpoint.data.synthetic.negatives import INDOOR_CASES, OUTDOOR_CASES, negative_pair, negative_pairs
 from hybridpoint.data.synthetic.outdoor import render_scan
 from hybridpoint.data.synthetic.scenes import (
     apply_transform,
@@ -400,8 +400,9 @@ def test_negatives_deterministic_by_seed(indoor_negatives):
         assert np.array_equal(a["ref_points"], b["ref_points"]) and np.array_equal(a["src_points"], b["src_points"])
     for a, c in zip(indoor_negatives, other):
         assert a["ref_points"].shape != c["ref_points"].shape or not np.array_equal(a["ref_points"], c["ref_points"])
-    # pair i does not depend on how many are drawn
+    # pair i does not depend on how many are drawn, nor on the pairs before it
     assert np.array_equal(list(negative_pairs("indoor", 1, seed=5))[0]["src_points"], other[0]["src_points"])
+    assert np.array_equal(negative_pair("indoor", 2, seed=5)["ref_points"], other[2]["ref_points"])
 
 
 def test_negatives_reject_bad_arguments():
@@ -411,3 +412,5 @@ def test_negatives_reject_bad_arguments():
         list(negative_pairs("indoor", -1))
     with pytest.raises(ConfigError, match="OutdoorConfig"):
         list(negative_pairs("outdoor", 1, config=IndoorConfig()))
+    with pytest.raises(ConfigError, match="index"):
+        negative_pair("indoor", -1)

@@ -1,7 +1,7 @@
 """Synthetic pairs that cannot be registered: the negatives a success flag is calibrated against.
 
-:func:`negative_pairs` cycles through the cases of a ``kind``; pair ``i`` of seed ``s`` is drawn from the seed
-sequence ``(s, i)``, so every pair is bitwise reproducible on its own.
+:func:`negative_pairs` cycles through the cases of a ``kind``; pair ``i`` of seed ``s`` (:func:`negative_pair`) is
+drawn from the seed sequence ``(s, i)``, so every pair is bitwise reproducible on its own.
 
 Indoor (3DMatch-like: ~2.5 cm spacing, a few mm of noise, 10-25k points except the lines):
 
@@ -46,28 +46,40 @@ Pair = dict[str, Any]
 
 def negative_pairs(kind: str, n: int, seed: int = 0,
                    config: IndoorConfig | OutdoorConfig | None = None) -> Iterator[Pair]:
-    """``n`` negative pairs of ``kind`` (``"indoor"`` / ``"outdoor"``), the cases in turn.
-
-    Yields dicts: ``name`` (``"<case>-<i>"``), ``case``, ``index``, ``ref_points`` / ``src_points`` (N, 3)
-    float64 and ``transform``: (4, 4) src -> ref true placement for the halves (under which they do not
-    overlap), None where the two clouds have no relation. ``config`` shrinks the rendered cases (tests).
-    """
-    cases = _CASES.get(kind)
-    if cases is None:
-        raise ConfigError(f"unknown negative kind '{kind}' (expected 'indoor' or 'outdoor')")
+    """``n`` negative pairs of ``kind`` (``"indoor"`` / ``"outdoor"``), the cases in turn: :func:`negative_pair`
+    for indices ``0 .. n - 1``."""
+    _check(kind, config)
     if int(n) < 0:
         raise ConfigError(f"n must be >= 0, got {n}")
+    for i in range(int(n)):
+        yield negative_pair(kind, i, seed, config)
+
+
+def negative_pair(kind: str, index: int, seed: int = 0, config: IndoorConfig | OutdoorConfig | None = None) -> Pair:
+    """Negative pair ``index`` of ``kind``: case ``cases[index % len(cases)]``, drawn from ``(seed, index)``.
+
+    Returns a dict: ``name`` (``"<case>-<index>"``), ``case``, ``index``, ``ref_points`` / ``src_points``
+    (N, 3) float64 and ``transform``: (4, 4) src -> ref true placement for the halves (under which they do not
+    overlap), None where the two clouds have no relation. ``config`` shrinks the rendered cases (tests).
+    """
+    _check(kind, config)
+    if int(index) < 0:
+        raise ConfigError(f"index must be >= 0, got {index}")
+    names = INDOOR_CASES if kind == "indoor" else OUTDOOR_CASES
+    cfg = config or (IndoorConfig() if kind == "indoor" else OutdoorConfig())
+    i = int(index)
+    case = names[i % len(names)]
+    ref, src, transform = _CASES[kind][case](np.random.default_rng((int(seed), i)), cfg)
+    return {"name": f"{case}-{i:03d}", "case": case, "index": i, "ref_points": np.asarray(ref, np.float64),
+            "src_points": np.asarray(src, np.float64), "transform": transform}
+
+
+def _check(kind: str, config: Any) -> None:
+    if kind not in _CASES:
+        raise ConfigError(f"unknown negative kind '{kind}' (expected 'indoor' or 'outdoor')")
     expected = IndoorConfig if kind == "indoor" else OutdoorConfig
     if config is not None and not isinstance(config, expected):
         raise ConfigError(f"{kind} negatives need a {expected.__name__}, got {type(config).__name__}")
-    cfg = config or expected()
-    names = INDOOR_CASES if kind == "indoor" else OUTDOOR_CASES
-    for i in range(int(n)):
-        case = names[i % len(names)]
-        rng = np.random.default_rng((int(seed), i))
-        ref, src, transform = cases[case](rng, cfg)
-        yield {"name": f"{case}-{i:03d}", "case": case, "index": i, "ref_points": np.asarray(ref, np.float64),
-               "src_points": np.asarray(src, np.float64), "transform": transform}
 
 
 # ------------------------------------------------------------------------------------ analytic shapes
