@@ -18,8 +18,8 @@ nodes, the share of src points within the model's acceptance radius of ref under
 them) and the entries of ``result.diagnostics`` (small arrays as lists, larger ones summarised).
 
 With ``--wrong-rotations`` each positive also gives ``wrong-rotation`` lines: the transform-dependent features
-(fitness, inlier_rmse, num_inliers, inlier_share, inlier_spread, point_fitness, point_rmse) of the same correspondences under
-a deliberately wrong estimate, the ground truth turned by that many degrees about the src centroid (random
+(fitness, inlier_rmse, num_inliers, inlier_share, inlier_spread, point_fitness, point_rmse) of the same
+correspondences under a deliberately wrong estimate, the ground truth turned by that many degrees about the src centroid (random
 axis; about the vertical outdoors). They cover "confident-looking wrong rotation" for the criterion; the
 result's own confidence does not exist for them (null).
 
