@@ -238,7 +238,7 @@ def summarise(records: list[dict[str, Any]]) -> list[str]:
     for r in records:
         if r["section"] == "rotation":
             groups.setdefault((r["list"], r["angle"], r["method"]), []).append(r)
-    head = (f"{'list':<18}{'rot':>5} {'method':<12}{'n':>4}{'RR':>8}{'RRE':>8}{'RTE':>8}{'s/pair':>8}{'max s':>8}"
+    head = (f"{'list':<18}{'rot':>5} {'method':<12}{'n':>4}{'succ':>8}{'RRE':>8}{'RTE':>8}{'s/pair':>8}{'max s':>8}"
             f"{'ok':>5}{'wrong':>6}{'missed':>7}")
     lines = [head]
     for (name, angle, method), rs in groups.items():
@@ -324,6 +324,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--synthetic-pairs", type=int, default=10, help="held-out synthetic pairs per kind (10)")
     p.add_argument("--cache", default=str(REPO / "runs" / "cache"), help="synthetic pair cache (runs/cache)")
     p.add_argument("--no-baseline", action="store_true", help="skip Open3D FPFH + RANSAC")
+    p.add_argument("--no-ours", action="store_true", help="only the baseline (e.g. to run it separately)")
+    p.add_argument("--summarize", nargs="+", default=None, metavar="JSONL",
+                   help="print the table of earlier --out files (runs of one machine) and exit")
     p.add_argument("--ransac-iterations", type=int, default=100000)
     p.add_argument("--negatives", action="store_true", help="also run ours on the synthetic negatives")
     p.add_argument("--negatives-per-case", type=int, default=2, help="negative pairs per case and kind (2)")
@@ -335,6 +338,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> None:
     args = build_parser().parse_args(argv)
+    if args.summarize:
+        records = [json.loads(line) for f in args.summarize for line in Path(f).read_text().splitlines()
+                   if line.strip()]
+        records.sort(key=lambda r: (r["section"], r.get("list", ""), r.get("angle", 0.0), r["method"] != "ours"))
+        print("\n".join(summarise(records) + [""] + summarise_negatives(records)))
+        return
     for flag, value in (("--limit", args.limit), ("--synthetic-pairs", args.synthetic_pairs),
                         ("--negatives-per-case", args.negatives_per_case), ("--ransac-iterations",
                                                                             args.ransac_iterations)):
@@ -366,12 +375,14 @@ def main(argv: list[str] | None = None) -> None:
             for case in cases(name, angles, args.limit, args.synthetic_pairs, Path(args.cache), args.seed):
                 base = {"section": "rotation", "list": name, "index": case.index, "angle": case.angle,
                         "axis": case.axis.tolist()}
-                result, error, secs = run_ours(case.src, case.ref, kwargs)
-                T = result.transform if result is not None else np.eye(4)
-                correct = result is not None and bool(SUCCESS[name](case.T_gt, T, case.src))
-                rec.add({**base, "method": "ours", "correct": correct, "seconds": secs, "error": error or None,
-                         **errors(case.T_gt, T, case.src), **result_fields(result)})
-                line = f"  {name} #{case.index} {case.angle:g}°: ours {'ok' if correct else 'wrong'} {secs:.1f}s"
+                line = f"  {name} #{case.index} {case.angle:g}°:"
+                if not args.no_ours:
+                    result, error, secs = run_ours(case.src, case.ref, kwargs)
+                    T = result.transform if result is not None else np.eye(4)
+                    correct = result is not None and bool(SUCCESS[name](case.T_gt, T, case.src))
+                    rec.add({**base, "method": "ours", "correct": correct, "seconds": secs, "error": error or None,
+                             **errors(case.T_gt, T, case.src), **result_fields(result)})
+                    line += f" ours {'ok' if correct else 'wrong'} {secs:.1f}s"
                 if baseline is not None:
                     t0 = time.perf_counter()
                     T_b = baseline(case.src, case.ref)[0]

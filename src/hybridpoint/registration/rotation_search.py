@@ -62,10 +62,15 @@ def principal_axes_rotations(ref: np.ndarray, src: np.ndarray) -> list[np.ndarra
     return out
 
 
-def so3_hypotheses(ref: np.ndarray, src: np.ndarray) -> list[np.ndarray]:
-    """(3, 3) rotations to try after the identity: principal-axes alignments, then the cube group."""
-    cube = [R for R in Rotation.create_group("O").as_matrix() if not np.allclose(R, np.eye(3))]
-    return principal_axes_rotations(ref, src) + _farthest_first(cube)
+# Rotation groups as search grids: every rotation is within this many degrees of one of their elements.
+GROUPS = {"cube": ("O", 62.1), "icosahedron": ("I", 44.3)}
+
+
+def so3_hypotheses(ref: np.ndarray, src: np.ndarray, grid: str = "cube") -> list[np.ndarray]:
+    """(3, 3) rotations to try after the identity: principal-axes alignments, then the elements of a rotation
+    group (``cube``: 24, ``icosahedron``: 60), farthest first."""
+    group = [R for R in Rotation.create_group(GROUPS[grid][0]).as_matrix() if not np.allclose(R, np.eye(3))]
+    return principal_axes_rotations(ref, src) + _farthest_first(group)
 
 
 def yaw_hypotheses(step_degrees: float = 45.0) -> list[np.ndarray]:
