@@ -78,8 +78,8 @@ def collect(args: argparse.Namespace) -> None:
             for entry in result.search_log:
                 T = np.asarray(entry["transform"]) @ M  # the estimate for the unturned source
                 ok = False if T_gt is None else correct(args.kind, src, T_gt, T)
-                row = {k: entry[k] for k in ("angle", "confidence", "inlier_ratio", "num_inliers", "overlap",
-                                              "constraint")}
+                row = {k: entry[k] for k in ("angle", "confidence", "inlier_ratio", "num_inliers", "inlier_cells",
+                                              "overlap", "constraint")}
                 row.update(kind=args.kind, case=case, turn=angle, hypothesis_angle=row.pop("angle"), correct=ok,
                            negative=T_gt is None)
                 row["angle"] = angle

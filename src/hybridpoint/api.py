@@ -285,7 +285,8 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
 
     run = lambda b: _estimate(model, b, timings, num_correspondences, estimator, ransac_iterations, seed)  # noqa
     best = run(batch)
-    assessor = Assessor(ref_pts, src_pts, 2.0 * cfg.pyramid.init_voxel_size, cfg.fine.acceptance_radius)
+    assessor = Assessor(ref_pts, src_pts, 2.0 * cfg.pyramid.init_voxel_size, cfg.fine.acceptance_radius,
+                        cfg.pyramid.voxel_size(cfg.pyramid.num_stages - 1))
 
     def assess(e: _Estimate):
         t0 = time.perf_counter()

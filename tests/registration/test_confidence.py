@@ -34,7 +34,7 @@ def _self_correspondences(points: np.ndarray, T: np.ndarray, k: int = 500):
 def test_degenerate_shapes_are_never_a_success(shape):
     pts = shape()
     T = np.eye(4)
-    assessor = Assessor(pts, pts, distance=0.05, acceptance_radius=0.1)
+    assessor = Assessor(pts, pts, distance=0.05, acceptance_radius=0.1, cell=0.2)
     ref_corr, src_corr = _self_correspondences(pts, T)
     verdict = assessor.assess(T, ref_corr, src_corr)
     assert verdict.features["overlap"] > 0.95 and verdict.features["inlier_ratio"] == 1.0
@@ -46,7 +46,7 @@ def test_a_room_aligned_with_itself_is_constrained():
     room = room_cloud(0)
     T = random_transform(3, 40.0)
     ref = room @ T[:3, :3].T + T[:3, 3]
-    assessor = Assessor(ref, room, distance=0.05, acceptance_radius=0.1)
+    assessor = Assessor(ref, room, distance=0.05, acceptance_radius=0.1, cell=0.2)
     ref_corr, src_corr = _self_correspondences(room[::7], T)
     right = assessor.assess(T, ref_corr, src_corr)
     assert right.features["constraint"] > 2 * GATES["constraint"] and right.features["overlap"] > 0.95
@@ -57,7 +57,7 @@ def test_a_room_aligned_with_itself_is_constrained():
 
 def test_failed_or_non_finite_estimates():
     pts = room_cloud(0)[::5]
-    assessor = Assessor(pts, pts, 0.05, 0.1)
+    assessor = Assessor(pts, pts, 0.05, 0.1, 0.2)
     assert assessor.assess(np.eye(4), pts[:0], pts[:0], failed="no node correspondence").failure_reason == \
         "no node correspondence"
     bad = np.full((4, 4), np.nan)

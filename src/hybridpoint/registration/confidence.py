@@ -3,7 +3,8 @@
 The criterion looks only at the estimate and the two clouds (never at ground truth):
 
 - ``inlier_ratio``: share of the model's correspondences within the acceptance radius under the estimate;
-- ``num_inliers``: their number;
+- ``num_inliers``: their number; ``inlier_cells``: how many cells of the coarsest grid they occupy (a wrong
+  estimate's inliers come from the one or two patches that proposed it, a right one's from the whole overlap);
 - ``overlap``: share of (a fixed subset of) the source points with a reference point within ``distance``
   (Open3D's fitness);
 - ``constraint``: how well the overlapping geometry pins down all six degrees of freedom: the smallest
@@ -58,7 +59,7 @@ class Assessor:
     """
 
     def __init__(self, ref_points: np.ndarray, src_points: np.ndarray, distance: float, acceptance_radius: float,
-                 seed: int = 0):
+                 cell: float, seed: int = 0):
         self.ref = np.asarray(ref_points, dtype=np.float64)
         src = np.asarray(src_points, dtype=np.float64)
         if len(src) > MAX_CHECK_POINTS:
@@ -66,22 +67,22 @@ class Assessor:
         self.src = src
         self.distance = float(distance)
         self.acceptance_radius = float(acceptance_radius)
+        self.cell = float(cell)
         self.tree = cKDTree(self.ref)
         self._normals: dict[int, np.ndarray] = {}
 
     def features(self, transform: np.ndarray, ref_corr: np.ndarray, src_corr: np.ndarray) -> dict[str, float]:
         """The criterion's inputs for ``transform`` (4, 4) src → ref and the (C, 3) correspondences."""
+        inliers, ratio, cells = 0, 0.0, 0
         if len(ref_corr):
-            residuals = np.linalg.norm(ref_corr - apply_transform(src_corr, transform), axis=1)
-            inliers = int(np.count_nonzero(residuals < self.acceptance_radius))
-            ratio = inliers / len(ref_corr)
-        else:
-            inliers, ratio = 0, 0.0
+            good = np.linalg.norm(ref_corr - apply_transform(src_corr, transform), axis=1) < self.acceptance_radius
+            inliers, ratio = int(np.count_nonzero(good)), float(good.mean())
+            cells = len(np.unique(np.floor(ref_corr[good] / self.cell).astype(np.int64), axis=0))
         moved = apply_transform(self.src, transform)
         dist, idx = self.tree.query(moved, k=1, distance_upper_bound=self.distance)
         hit = np.isfinite(dist)
-        return {"inlier_ratio": float(ratio), "num_inliers": float(inliers), "overlap": float(hit.mean()),
-                "constraint": self._constraint(idx[hit])}
+        return {"inlier_ratio": ratio, "num_inliers": float(inliers), "inlier_cells": float(cells),
+                "overlap": float(hit.mean()), "constraint": self._constraint(idx[hit])}
 
     def assess(self, transform: np.ndarray, ref_corr: np.ndarray, src_corr: np.ndarray,
                failed: str = "") -> Assessment:
