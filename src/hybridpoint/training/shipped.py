@@ -10,7 +10,7 @@ from ..data.datasets import SyntheticDataset
 from ..data.synthetic import OutdoorConfig, SyntheticPairDataset
 
 PRESETS = {"indoor": "indoor-small", "outdoor": "outdoor-small"}
-NUM_TRAIN_PAIRS = {"indoor": 320, "outdoor": 600}
+NUM_TRAIN_PAIRS = {"indoor": 500, "outdoor": 600}
 TRAIN_SEED, HELD_OUT_SEED = 1000, 9000
 TRAIN_OVERLAP, HELD_OUT_OVERLAP = (0.25, 1.0), (0.3, 1.0)  # indoor only; outdoor pairs are set by distance
 OUTDOOR_PAIR_DISTANCE = (2.0, 12.0)  # metres: KITTI's benchmark pairs are >= 10 m, the real scans here 1-6 m
