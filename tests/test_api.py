@@ -112,7 +112,7 @@ def test_bad_clouds_raise_typed_errors(tiny_model, bad, needle):
     _, ref, _ = room_pair(0)
     with pytest.raises(PointCloudError) as err:
         hybridpoint.register(bad, ref, tiny_model)
-    assert "\n" not in str(err.value)
+    assert needle in str(err.value) and "\n" not in str(err.value)
 
 
 def test_millimetre_input_is_explained(tiny_model):

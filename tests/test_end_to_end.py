@@ -14,8 +14,7 @@ import torch
 
 import hybridpoint
 from hybridpoint.registration.metrics import relative_rotation_error, relative_translation_error
-from tests.conftest import Case
-from tests.model.test_network_parity import model_for
+from tests.conftest import Case, model_for
 
 
 def _rows(a: np.ndarray, b: np.ndarray) -> set:

@@ -13,6 +13,7 @@ import pytest
 from hybridpoint.data import neighbors as nb
 from hybridpoint.data.neighbors import down_up_neighbors, neighbor_sq_distances, radius_neighbors
 from hybridpoint.errors import ConfigError, PointCloudError
+from tests.conftest import UNITS_CASES
 from tests.data.test_grid import is_alias, num_stages
 
 
@@ -84,9 +85,8 @@ def test_down_up_equals_two_searches(case):
     np.testing.assert_array_equal(up, radius_neighbors(fine, coarse, f_len, c_len, 2 * r, 25))
 
 
+@pytest.mark.parametrize("case", UNITS_CASES, indirect=True)
 def test_units_against_brute_force(case):
-    if not case.has("units"):
-        pytest.skip(f"{case.name} has no units.npz")
     u = case.npz("units")
     q, s = u["radius_query_points"], u["radius_support_points"]
     radius, limit = float(u["radius_radius"]), int(u["radius_limit"])

@@ -11,8 +11,10 @@ from hybridpoint.config import from_reference_config, get_config
 from hybridpoint.data.neighbors import radius_neighbors
 from hybridpoint.data.pyramid import Pyramid, build_pyramid, calibrate_neighbor_limits, center_clouds
 from hybridpoint.errors import ConfigError, PointCloudError
+from tests.conftest import UNITS_CASES
 from tests.data.test_grid import bits, num_stages, sorted_rows
 from tests.data.test_neighbors import searches
+from tests.parity_tolerances import TOLERANCES
 
 
 def stored_nodes_sampler(case):
@@ -70,15 +72,14 @@ def test_pyramid_matches_preprocess(case):
         assert ours.shape == (call["num_queries"], case.get("preprocess", key).shape[1])
 
 
+@pytest.mark.parametrize("case", UNITS_CASES, indirect=True)  # the GeoTransformer case's levels 0-2 are 3DMatch's
 def test_sorted_grid_order(case):
     """Level 1 is bitwise the same set. Deeper levels sum each cell in a different input order, so they
-    match the reference only to float32 round-off (parity README §4: 1e-6 m, KITTI 1e-5 m); the calibrated
-    limits do not change."""
-    if case.name == "geotransformer_3dmatch_small":
-        pytest.skip("levels 0-2 are the hybridpoint_3dmatch ones")
+    match the reference only to float32 round-off (tests/parity_tolerances.py); the calibrated limits do not
+    change."""
     sampler, _ = stored_nodes_sampler(case)
     pyr = build_pyramid(inputs(case), config_of(case), node_sampler=sampler)
-    tol = 1e-5 if num_stages(case) == 5 else 1e-6
+    tol = TOLERANCES["grid_points_kitti" if num_stages(case) == 5 else "grid_points_3dmatch"].atol
     for i in range(1, num_stages(case) - 1):
         ours, theirs = pyr.points[i], case.get("preprocess", f"points_{i}")
         np.testing.assert_array_equal(pyr.lengths[i], case.get("preprocess", f"lengths_{i}"))
@@ -97,9 +98,8 @@ def test_calibrated_limits(case):
     assert limits == case.config["neighbor_limits_calibrated_on_this_pair"]
 
 
+@pytest.mark.parametrize("case", ["geotransformer_3dmatch_small"], indirect=True)
 def test_calibration_stops_after_threshold(case):
-    if case.name != "geotransformer_3dmatch_small":
-        pytest.skip("one case is enough")
     batches = iter([inputs(case), "never consumed"])  # the pair has > 700 samples on every level
     calibrate_neighbor_limits(batches, config_of(case), sample_threshold=700)
     assert next(batches) == "never consumed"

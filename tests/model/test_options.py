@@ -1,4 +1,5 @@
-"""Options beyond the reference and the ablation switches of the paper's Tables 2 and 3."""
+"""Options beyond the reference and the ablation switches of the paper's Tables 2 and 3, on synthetic node
+sets (no reference vectors needed)."""
 
 from __future__ import annotations
 
@@ -11,20 +12,35 @@ from hybridpoint.data.pyramid import build_pyramid
 from hybridpoint.model.checkpoint import create_model, load_checkpoint, save_checkpoint
 from hybridpoint.model.matching import dual_classes_matching
 from hybridpoint.training.losses import registration_loss
-from tests.conftest import Case
-from tests.helpers import room_pair, tiny_config
+from tests.helpers import random_transform, room_cloud, room_pair, tiny_config
 
 
-def _coarse_inputs():
-    case = Case("hybridpoint_3dmatch")
-    ev = lambda k: torch.from_numpy(case.get("model_eval", k))  # noqa: E731
-    return (ev("ref_feats_c"), ev("src_feats_c"), ev("ref_points_c"), ev("src_points_c"), ev("ref_node_masks"),
-            ev("src_node_masks"), int(ev("ref_length_iss")), int(ev("src_length_iss"))), case
+def _coarse_inputs(seed: int = 0):
+    """Nodes of a room (ref: 140, the first 60 salient; src: 130, the first 55 salient) where 70 % of the src
+    nodes are moved ref nodes (5 mm noise) of the same class with noisy copies of their features, the rest
+    random; 32-dim unit features; a few empty (masked) nodes. Returns dual_classes_matching's inputs."""
+    rng = np.random.default_rng(seed)
+    room = room_cloud(seed)
+    ref_pts = room[rng.choice(len(room), 140, replace=False)]
+    n_src, rs, ss = 130, 60, 55
+    ref_f = rng.normal(size=(140, 32))
+    match = np.concatenate([rng.choice(rs, ss, replace=False), rs + rng.choice(140 - rs, n_src - ss, replace=False)])
+    true = rng.random(n_src) < 0.7
+    T = random_transform(seed + 1)
+    src_pts = np.where(true[:, None], (ref_pts[match] - T[:3, 3]) @ T[:3, :3], rng.uniform(0, 3, (n_src, 3)))
+    src_pts = src_pts + rng.normal(scale=0.005, size=src_pts.shape)
+    src_f = np.where(true[:, None], ref_f[match] + rng.normal(scale=0.5, size=(n_src, 32)), rng.normal(size=(n_src, 32)))
+    unit = lambda f: torch.nn.functional.normalize(torch.from_numpy(f).float(), dim=1)  # noqa: E731
+    ref_m, src_m = torch.ones(140, dtype=torch.bool), torch.ones(n_src, dtype=torch.bool)
+    ref_m[[5, 100]] = False
+    src_m[[7]] = False
+    return (unit(ref_f), unit(src_f), torch.from_numpy(ref_pts).float(), torch.from_numpy(src_pts).float(), ref_m,
+            src_m, rs, ss)
 
 
 @pytest.mark.parametrize("spectral", ["none", "salient", "nonsalient", "both"])
 def test_spectral_branches(spectral):
-    args, case = _coarse_inputs()
+    args = _coarse_inputs()
     cfg = get_config("3dmatch", coarse={"spectral": spectral}).coarse
     m = dual_classes_matching(*args, cfg)
     iss, sup = m.debug["iss_select"], m.debug["sup_select"]
@@ -36,14 +52,14 @@ def test_spectral_branches(spectral):
 
 
 def test_single_topk_without_dual_matching():
-    args, _ = _coarse_inputs()
+    args = _coarse_inputs()
     cfg = get_config("3dmatch-hybrid-nodm").coarse
     m = dual_classes_matching(*args, cfg)
     assert len(m.ref_indices) == cfg.num_correspondences and m.num_salient_pairs == 0
 
 
 def test_scale_aware_threshold_changes_spectral_matching():
-    args, _ = _coarse_inputs()
+    args = _coarse_inputs()
     cfg = get_config("3dmatch").coarse
     default = dual_classes_matching(*args, cfg)
     wide = dual_classes_matching(*args, cfg, sm_threshold=0.5)
