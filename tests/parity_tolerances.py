@@ -57,6 +57,7 @@ LAMBDA3_K64 = 8  # 3×3 LAPACK SVD: backward error p(3)·u64·‖C‖ = p(3)·u6
 LAMBDA3_K32 = 8  # relative: 1/|d| (3-term float32 sum + sqrt + reciprocal, <= 3 ulp) and the weight sum (<= 4 ulp)
 DIST_K = 16  # |x|² - 2x·y + |y|² in float32: <= 8u(|x|²+|y|²) on each machine, two machines
 DIST_ULP = 2  # torch's float32 sqrt is not always correctly rounded (1 ulp), on each machine
+PROCRUSTES_EPS = 1e-5  # weighted_procrustes' weight normalisation Σw + eps (the reference's)
 SM_K = 8  # |s_i - s_j| in float32: difference, 3 squares, 3-term sum, sqrt <= 4 ulp of the distance; two machines
 
 
@@ -98,6 +99,8 @@ def sm_compatibility_atol(corr: np.ndarray, inlier_threshold: float = 0.1) -> np
 class ProcrustesConditioning:
     rotation_atol: float  # bound on |ΔR| (entries); inf when the rotation is undetermined
     translation_atol: float  # bound on |Δt| (m)
+    centroid: np.ndarray  # the fit's (shrunk) weighted src centroid s̄, which every fit maps onto r̄
+    centroid_atol: float  # bound on |Δ(R s̄ + t)| (m): determined however ill-conditioned R is
     h_error: float  # bound on |δH| (m²)
     rounding: float  # float32 rounding of one transformed point (m)
     singular_values: np.ndarray  # of the weighted cross-covariance H
@@ -118,9 +121,10 @@ def procrustes_conditioning(src: np.ndarray, ref: np.ndarray, weights: np.ndarra
     coordinates of size ``scale``; ρ = weighted rms spread). The rotation moves by ``|δH| / (σ2 + det·σ3)``,
     the smallest sum of two effective singular values: 0 for collinear or coincident points, and small for
     a patch whose *ref* points are degenerate even when its src spread is not. The translation moves by that
-    times ``|s̄|``, plus the rounding of coordinates of size ``scale``.
+    times ``|s̄|``, but the image of the centroid, ``R s̄ + t = r̄``, only by the round-off of the two weighted
+    centroid sums (<= γ_n·scale each, on each machine) and of ``t``.
     """
-    w = weights.astype(np.float64) / max(float(weights.sum()), 1e-300)
+    w = weights.astype(np.float64) / (float(weights.sum()) + PROCRUSTES_EPS)
     s, r = src.astype(np.float64), ref.astype(np.float64)
     cs, cr = w @ s, w @ r
     ds, dr = s - cs, r - cr
@@ -131,8 +135,9 @@ def procrustes_conditioning(src: np.ndarray, ref: np.ndarray, weights: np.ndarra
     rho = np.sqrt(w @ (ds**2).sum(1)) + np.sqrt(w @ (dr**2).sum(1))
     dh = U32 * (sv[0] + scale * rho)
     rot = dh / gap if gap > 0 else np.inf
-    trans = rot * np.linalg.norm(cs) + 4 * U32 * scale
-    return ProcrustesConditioning(float(rot), float(trans), float(dh), 3 * U32 * scale, sv)
+    centroid_atol = 2 * 2 * (len(s) + 4) * U32 * scale
+    trans = rot * np.linalg.norm(cs) + centroid_atol
+    return ProcrustesConditioning(float(rot), float(trans), cs, float(centroid_atol), float(dh), 3 * U32 * scale, sv)
 
 
 def weighted_fit(transform: np.ndarray, src: np.ndarray, ref: np.ndarray, weights: np.ndarray) -> float:

@@ -255,10 +255,12 @@ def _verification(scores: np.ndarray, cfg) -> np.ndarray:
 
 
 def _check_transform(ours: np.ndarray, ref: np.ndarray, src_pts, ref_pts, weights, scale: float, what: str) -> str:
-    """One Procrustes result against the reference's, fed the same weighted correspondences: by its
-    parameters where they are determined (conditioning-scaled bound below the README's 1e-4), else by its
-    weighted fit, which is determined however degenerate the points. Returns how it was judged."""
+    """One Procrustes result against the reference's, fed the same weighted correspondences: always by where
+    it maps the weighted src centroid and by its weighted fit (both determined however degenerate the points
+    are), and by its parameters where the conditioning-scaled bound is small. Returns how it was judged."""
     cond = procrustes_conditioning(src_pts, ref_pts, weights, scale)
+    image = lambda T: T[:3, :3].astype(np.float64) @ cond.centroid + T[:3, 3]  # noqa: E731
+    assert_within(image(ours), image(ref), cond.centroid_atol, what=f"{what} image of the src centroid")
     fit_ref = weighted_fit(ref, src_pts, ref_pts, weights)
     assert_within(weighted_fit(ours, src_pts, ref_pts, weights), fit_ref, cond.fit_atol(np.sqrt(fit_ref)),
                   what=f"{what} weighted fit (m²)")
