@@ -50,6 +50,10 @@ TOLERANCES: dict[str, Tol] = {
     "grid_points_kitti": Tol(0.0, 1e-5, "the same with coordinates up to 80 m (README §4)"),
     "gt_overlaps": Tol(1e-6, 0.0, "ratios of small integers (README §4)"),
     "losses": Tol(1e-5, 0.0, "sums of float32 terms over the stored output dict (README §4)"),
+    "loss_gradients": Tol(1e-4, 1e-7, "circle-loss gradients: float32 logsumexp over <= 180 pairs of unit "
+                                      "features, each entry a sum of ~1e2 terms; atol for entries near 0"),
+    "procrustes_units": Tol(0.0, 1e-5, "README §4; the unit problems have well-spread random points, so the "
+                                       "3×3 SVD is well-conditioned and 1e-5 is ~100 ulps of round-off"),
 }
 
 # Per-entry bounds (functions below); the constants are how many round-offs each step contributes.

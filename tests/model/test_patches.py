@@ -23,6 +23,7 @@ from hybridpoint.model.patches import (
     point_to_node_partition,
 )
 from tests.conftest import Case
+from tests.parity_tolerances import TOLERANCES
 
 def _t(a: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(a))
@@ -120,8 +121,8 @@ def test_gt_node_correspondences(case: Case, stem: str, monkeypatch: pytest.Monk
     )
     assert indices.dtype == torch.int64 and overlaps.dtype == torch.float32
     np.testing.assert_array_equal(indices.numpy(), get("gt_node_corr_indices").numpy())
-    # rtol 1e-6: ratios of small integers averaged in float32 (README §4).
-    np.testing.assert_allclose(overlaps.numpy(), get("gt_node_corr_overlaps").numpy(), rtol=1e-6, atol=0)
+    tol = TOLERANCES["gt_overlaps"]
+    np.testing.assert_allclose(overlaps.numpy(), get("gt_node_corr_overlaps").numpy(), rtol=tol.rtol, atol=tol.atol)
 
 
 # ------------------------------------------------------------------------------------------ hand-made cases

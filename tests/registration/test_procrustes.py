@@ -8,14 +8,13 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from hybridpoint.registration.procrustes import apply_transform, inverse_transform, weighted_procrustes
-from tests.conftest import Case
+from tests.conftest import UNITS_CASES, Case
+from tests.parity_tolerances import TOLERANCES
 
-UNIT_CASES = ["hybridpoint_3dmatch", "hybridpoint_kitti_small"]
-# README §4 asks for 1e-5; on this machine (same torch/LAPACK as the reference run) the results are bitwise.
-ATOL = 1e-5
+ATOL = TOLERANCES["procrustes_units"].atol
 
 
-@pytest.fixture(params=UNIT_CASES)
+@pytest.fixture(params=UNITS_CASES)
 def units(request):
     z = Case(request.param).npz("units")
     return {k: torch.from_numpy(z[k]) for k in z.files if k.startswith("procrustes_")}

@@ -20,7 +20,10 @@ from hybridpoint.training.losses import (
     registration_loss,
     weighted_circle_loss,
 )
-from tests.conftest import Case, require
+from tests.conftest import UNITS_CASES, Case
+from tests.parity_tolerances import TOLERANCES
+
+LOSS, GRAD = TOLERANCES["losses"], TOLERANCES["loss_gradients"]
 
 _OUTPUT_KEYS = (
     "ref_feats_c", "src_feats_c", "gt_node_corr_indices", "gt_node_corr_overlaps",
@@ -38,7 +41,6 @@ def _loss_cfg(case: Case) -> LossConfig:
 
 
 def _units(case: Case):
-    require(case.root / "units.npz")
     return case.npz("units")
 
 
@@ -48,9 +50,10 @@ def test_registration_loss_matches_losses_json(case: Case) -> None:
     losses = registration_loss(output, _t(case.npz("input")["transform"]), _loss_cfg(case))
     expected = json.loads((case.root / "losses.json").read_text())
     for key in ("coarse_loss", "fine_loss", "loss"):
-        np.testing.assert_allclose(losses[key].item(), expected[key], rtol=1e-5, err_msg=key)
+        np.testing.assert_allclose(losses[key].item(), expected[key], rtol=LOSS.rtol, err_msg=key)
 
 
+@pytest.mark.parametrize("case", UNITS_CASES, indirect=True)
 def test_circle_loss_and_gradients(case: Case) -> None:
     u = _units(case)
     ref = _t(u["circle_ref_feats"]).requires_grad_()
@@ -59,17 +62,18 @@ def test_circle_loss_and_gradients(case: Case) -> None:
         ref, src, _t(u["circle_gt_node_corr_indices"]), _t(u["circle_gt_node_corr_overlaps"]), _loss_cfg(case)
     )
     loss.backward()
-    np.testing.assert_allclose(loss.item(), float(u["circle_loss"]), rtol=1e-5)
-    np.testing.assert_allclose(ref.grad.numpy(), u["circle_grad_ref_feats"], rtol=1e-4, atol=1e-7)
-    np.testing.assert_allclose(src.grad.numpy(), u["circle_grad_src_feats"], rtol=1e-4, atol=1e-7)
+    np.testing.assert_allclose(loss.item(), float(u["circle_loss"]), rtol=LOSS.rtol)
+    np.testing.assert_allclose(ref.grad.numpy(), u["circle_grad_ref_feats"], rtol=GRAD.rtol, atol=GRAD.atol)
+    np.testing.assert_allclose(src.grad.numpy(), u["circle_grad_src_feats"], rtol=GRAD.rtol, atol=GRAD.atol)
 
 
+@pytest.mark.parametrize("case", UNITS_CASES, indirect=True)
 def test_fine_loss_unit(case: Case) -> None:
     u = _units(case)
     args = [_t(u[f"fineloss_{k}"]) for k in
             ("ref_knn_points", "src_knn_points", "ref_knn_masks", "src_knn_masks", "matching_scores", "transform")]
     loss = fine_matching_loss(*args, _loss_cfg(case).positive_radius)
-    np.testing.assert_allclose(loss.item(), float(u["fineloss_loss"]), rtol=1e-5)
+    np.testing.assert_allclose(loss.item(), float(u["fineloss_loss"]), rtol=LOSS.rtol)
 
 
 # ------------------------------------------------------------------------------------------ hand-made cases
