@@ -23,7 +23,8 @@ SHARED = Path(os.environ.get("HYBRIDPOINT_SHARED", REPO.parent / "shared"))
 PARITY = SHARED / "parity"
 DATA = SHARED / "data"
 PARITY_CASES = ["hybridpoint_3dmatch", "hybridpoint_kitti_small", "geotransformer_3dmatch_small"]
-UNITS_CASES = ["hybridpoint_3dmatch", "hybridpoint_kitti_small"]  # the cases with a units.npz
+HYBRIDPOINT_CASES = ["hybridpoint_3dmatch", "hybridpoint_kitti_small"]  # hybrid nodes (the others: superpoints)
+UNITS_CASES = HYBRIDPOINT_CASES  # the cases with a units.npz
 
 # The platform the parity vectors were made on. ../shared/parity/README.md gives only the versions (torch
 # 2.13.0+cpu, numpy 2.4, a shared 2-core VM); the rest is inferred: the whole suite, bitwise checks included,

@@ -30,9 +30,10 @@ class Tol:
 TOLERANCES: dict[str, Tol] = {
     "features": Tol(1e-4, 1e-4, "KPConv/GroupNorm/matmul summation order differs between kernels; GroupNorm pools "
                                 "~1e4 points (README §4)"),
-    "transformer": Tol(1e-4, 1e-4, "attention softmax over <= 400 nodes after 6 layers of float32 matmuls (README §4)"),
-    "coarse_scores": Tol(1e-4, 1e-9, "dual-normalised exp(-d²): worst case 2·γ_256 (d² from a 256-dim dot) + 2·γ_400 "
-                                     "(row and column sums) = 7.9e-5 relative; atol only for exact zeros"),
+    "transformer": Tol(1e-4, 1e-4, "attention softmax over <= 400 nodes after 6 layers of float32 matmuls "
+                                   "(README §4)"),
+    "coarse_scores": Tol(1e-4, 1e-9, "dual-normalised exp(-d²): worst case 2·γ_256 (d² from a 256-dim dot) "
+                                     "+ 2·γ_400 (row and column sums) = 7.9e-5 relative; atol for exact zeros"),
     "coarse_tie": Tol(1e-5, 0.0, "near-tie width for top-k order/cut: rms round-off of the same score, "
                                  "~(2√256 + 2√400)·u = 4e-6, ×2.5; the median gap between scores is 1e-4"),
     "sm_eig": Tol(1e-4, 1e-6, "10 power iterations on an M perturbed at ~1e-4 relative (sm_compat below); "

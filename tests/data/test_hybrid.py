@@ -23,7 +23,7 @@ from hybridpoint.data.hybrid import (
     sample_nodes,
 )
 from hybridpoint.errors import ConfigError, PointCloudError
-from tests.conftest import UNITS_CASES, Case
+from tests.conftest import HYBRIDPOINT_CASES, Case
 from tests.parity_tolerances import (
     assert_mask_equivalent,
     assert_topk_equivalent,
@@ -36,7 +36,7 @@ from tests.parity_tolerances import (
 CLOUDS = ["ref", "src"]
 
 
-@pytest.fixture(params=UNITS_CASES, scope="module")
+@pytest.fixture(params=HYBRIDPOINT_CASES, scope="module")
 def hcase(request) -> Case:
     return Case(request.param)
 

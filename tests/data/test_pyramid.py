@@ -11,7 +11,7 @@ from hybridpoint.config import from_reference_config, get_config
 from hybridpoint.data.neighbors import radius_neighbors
 from hybridpoint.data.pyramid import Pyramid, build_pyramid, calibrate_neighbor_limits, center_clouds
 from hybridpoint.errors import ConfigError, PointCloudError
-from tests.conftest import UNITS_CASES
+from tests.conftest import HYBRIDPOINT_CASES
 from tests.data.test_grid import bits, num_stages, sorted_rows
 from tests.data.test_neighbors import searches
 from tests.parity_tolerances import TOLERANCES
@@ -72,7 +72,7 @@ def test_pyramid_matches_preprocess(case):
         assert ours.shape == (call["num_queries"], case.get("preprocess", key).shape[1])
 
 
-@pytest.mark.parametrize("case", UNITS_CASES, indirect=True)  # the GeoTransformer case's levels 0-2 are 3DMatch's
+@pytest.mark.parametrize("case", HYBRIDPOINT_CASES, indirect=True)  # GeoTransformer levels 0-2 are 3DMatch's
 def test_sorted_grid_order(case):
     """Level 1 is bitwise the same set. Deeper levels sum each cell in a different input order, so they
     match the reference only to float32 round-off (tests/parity_tolerances.py); the calibrated limits do not

@@ -106,18 +106,21 @@ def test_transformer(case):
     with torch.no_grad():
         ref, src = model.transformer(ref_c[None], src_c[None], feats_c[None, :n], feats_c[None, n:], trace=trace)
     files = case.npz("model_eval").files
+    def close(actual, key: str, what: str) -> None:
+        assert_close(actual, case.get("model_eval", key), tol="transformer", what=what)
+
     if "transformer_ref_embedding_sub16" in files:
         (ref_emb, src_emb), (ref_in, src_in) = trace[0], trace[1]
-        assert_close(ref_emb[0, :16, :16], case.get("model_eval", "transformer_ref_embedding_sub16"), what="embedding", tol="transformer")
-        assert_close(src_emb[0, :16, :16], case.get("model_eval", "transformer_src_embedding_sub16"), what="embedding", tol="transformer")
-        assert_close(ref_in[0], case.get("model_eval", "transformer_in_proj_ref"), what="in_proj", tol="transformer")
-        assert_close(src_in[0], case.get("model_eval", "transformer_in_proj_src"), what="in_proj", tol="transformer")
+        close(ref_emb[0, :16, :16], "transformer_ref_embedding_sub16", "embedding")
+        close(src_emb[0, :16, :16], "transformer_src_embedding_sub16", "embedding")
+        close(ref_in[0], "transformer_in_proj_ref", "in_proj")
+        close(src_in[0], "transformer_in_proj_src", "in_proj")
         for j, (r, sr) in enumerate(trace[2:]):
-            assert_close(r[0], case.get("model_eval", f"transformer_layer{j}_ref"), what=f"layer {j}", tol="transformer")
-            assert_close(sr[0], case.get("model_eval", f"transformer_layer{j}_src"), what=f"layer {j}", tol="transformer")
-    assert_close(ref[0], case.get("model_eval", "transformer_ref_feats_out"), tol="transformer")
-    assert_close(src[0], case.get("model_eval", "transformer_src_feats_out"), tol="transformer")
-    assert_close(torch.nn.functional.normalize(ref[0], dim=1), case.get("model_eval", "ref_feats_c"), tol="transformer")
+            close(r[0], f"transformer_layer{j}_ref", f"layer {j}")
+            close(sr[0], f"transformer_layer{j}_src", f"layer {j}")
+    close(ref[0], "transformer_ref_feats_out", "output")
+    close(src[0], "transformer_src_feats_out", "output")
+    close(torch.nn.functional.normalize(ref[0], dim=1), "ref_feats_c", "normalised output")
 
 
 def _pairs(r, s) -> list[tuple[int, int]]:

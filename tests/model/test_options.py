@@ -29,7 +29,8 @@ def _coarse_inputs(seed: int = 0):
     T = random_transform(seed + 1)
     src_pts = np.where(true[:, None], (ref_pts[match] - T[:3, 3]) @ T[:3, :3], rng.uniform(0, 3, (n_src, 3)))
     src_pts = src_pts + rng.normal(scale=0.005, size=src_pts.shape)
-    src_f = np.where(true[:, None], ref_f[match] + rng.normal(scale=0.5, size=(n_src, 32)), rng.normal(size=(n_src, 32)))
+    noisy = ref_f[match] + rng.normal(scale=0.5, size=(n_src, 32))
+    src_f = np.where(true[:, None], noisy, rng.normal(size=(n_src, 32)))
     unit = lambda f: torch.nn.functional.normalize(torch.from_numpy(f).float(), dim=1)  # noqa: E731
     ref_m, src_m = torch.ones(140, dtype=torch.bool), torch.ones(n_src, dtype=torch.bool)
     ref_m[[5, 100]] = False
