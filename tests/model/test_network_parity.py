@@ -96,6 +96,12 @@ def test_backbone_features(case):
             assert_close(feats[level - 1][rows], case.get("model_eval", f"{key}__subset"), what=key)
 
 
+# Measured on the 2-core development VM under load: the GeoTransformer case's transformer takes ~50 s.
+TRANSFORMER_RUNS = [pytest.param(n, marks=pytest.mark.slow) if n == "geotransformer_3dmatch_small" else n
+                    for n in PARITY_CASES]
+
+
+@pytest.mark.parametrize("case", TRANSFORMER_RUNS, indirect=True)
 def test_transformer(case):
     model = model_for(case)
     s = case.config["backbone"]["num_stages"]
