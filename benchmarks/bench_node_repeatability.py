@@ -29,7 +29,6 @@ Usage: ``.venv/bin/python benchmarks/bench_node_repeatability.py [--data DIR] [-
 from __future__ import annotations
 
 import argparse
-import pickle
 import time
 from pathlib import Path
 
@@ -40,6 +39,7 @@ from hybridpoint.config import SamplerConfig, get_config
 from hybridpoint.data.grid import grid_subsample
 from hybridpoint.data.hybrid import sample_nodes
 from hybridpoint.data.io import read_points
+from hybridpoint.utils.unpickle import load_pickle
 
 DEFAULT_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "3dmatch_mini"
 MODES = ("superpoint", "salient", "hybrid")
@@ -131,8 +131,7 @@ def evaluate_pair(
 
 def run_benchmark(name: str, data: Path, args: argparse.Namespace) -> None:
     cfg = get_config("3dmatch")
-    with open(data / "metadata" / f"{name}.pkl", "rb") as f:
-        metadata = pickle.load(f)[: args.limit]
+    metadata = load_pickle(data / "metadata" / f"{name}.pkl")[: args.limit]
     cache: dict[str, list[np.ndarray]] = {}
 
     def levels(rel: str) -> list[np.ndarray]:

@@ -20,6 +20,7 @@ from scipy.spatial import cKDTree
 
 from hybridpoint.data.synthetic import make_indoor_pair, make_outdoor_pair
 from hybridpoint.data.synthetic.scenes import grid_barycentre
+from hybridpoint.utils.unpickle import load_torch_array
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
@@ -61,12 +62,10 @@ def run(name: str, make, n: int, stats: bool) -> None:
 
 
 def compare_real() -> None:
-    import torch
-
     frags = sorted(glob.glob(str(SHARED / "3dmatch_mini" / "data" / "test" / "*" / "*.pth")))
     if frags:
-        st = [cloud_stats(torch.load(f, weights_only=False)) for f in frags[:5]]
-        n = [len(torch.load(f, weights_only=False)) for f in frags]
+        st = [cloud_stats(load_torch_array(f)) for f in frags[:5]]
+        n = [len(load_torch_array(f)) for f in frags]
         print(f"{'real 3DMatch (test)':22s} points {min(n)}-{max(n)}  " + "  ".join(
             f"{k}={np.median([s[k] for s in st]):.2f}" for k in st[0]))
     scans = sorted(glob.glob(str(SHARED / "kitti_scans" / "*.bin")))

@@ -16,7 +16,6 @@ The baselines need Open3D: pip install open3d-cpu (and apt-get install libusb-1.
 from __future__ import annotations
 
 import argparse
-import pickle
 import time
 from pathlib import Path
 from typing import Callable
@@ -27,6 +26,7 @@ from scipy.spatial import cKDTree
 from hybridpoint.data.grid import grid_subsample
 from hybridpoint.data.io import read_points
 from hybridpoint.registration import metrics as M
+from hybridpoint.utils.unpickle import load_pickle
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 # list -> (FPFH voxel, IR radius of the correspondences, success test on (T_gt, T_est, src points)).
@@ -53,8 +53,7 @@ def load_pairs(name: str, max_pairs: int | None) -> list[tuple[np.ndarray, np.nd
             pairs.append((read_points(root / f"{int(row[1]):06d}.bin"), ref, row[2:].reshape(4, 4)))
     else:
         root = DATA / "3dmatch_mini"
-        with open(root / "metadata" / f"{name}.pkl", "rb") as f:
-            entries = pickle.load(f)
+        entries = load_pickle(root / "metadata" / f"{name}.pkl")
         for e in entries[:max_pairs]:
             T = np.eye(4)
             T[:3, :3], T[:3, 3] = e["rotation"], e["translation"]

@@ -234,11 +234,9 @@ def _setup(ds: PairDataset, config: Config | str | None, augment: bool, point_li
 def _load_pickle(path: Path) -> Any:
     if not path.is_file():
         raise FileFormatError(f"{path}: metadata file not found")
-    try:
-        with open(path, "rb") as f:
-            return pickle.load(f)
-    except Exception as exc:  # truncated / not a pickle / missing class
-        raise FileFormatError(f"{path}: not a readable metadata pickle ({type(exc).__name__}: {exc})") from None
+    from ..utils.unpickle import load_pickle
+
+    return load_pickle(path, "metadata pickle")  # plain types and NumPy arrays only: a file cannot run code
 
 
 def _metadata_path(root: Path, metadata_pkl: str | Path | None, split: str) -> Path:

@@ -117,8 +117,9 @@ def _read_npz(path: Path) -> np.ndarray:
 def _read_pth(path: Path) -> np.ndarray:
     import torch
 
-    # The 3DMatch release pickles NumPy arrays, which weights_only=True refuses: only load trusted files.
-    obj = torch.load(path, map_location="cpu", weights_only=False)
+    from ..utils.unpickle import load_torch_array
+
+    obj = load_torch_array(path)  # weights_only=True plus the NumPy array globals: a file cannot run code
     if isinstance(obj, dict):
         if "points" not in obj:
             raise _fail(path, f"dict without a 'points' key (keys: {', '.join(map(str, list(obj)[:8]))})")

@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import json
 import os
-import pickle
 import sys
 import tempfile
 import time
@@ -48,6 +47,7 @@ from ..errors import ConfigError, FileFormatError, RegistrationError
 from ..registration.metrics import (inlier_ratio, kitti_success, registration_error_3dmatch,
                                     relative_rotation_error, relative_translation_error, rmse_src)
 from ..registration.ransac import ransac_registration
+from ..utils.unpickle import load_pickle
 from .logs import LogEntry, evaluate_logs, read_info, read_log, write_log
 from .tables import format_tables, write_combined_tables
 
@@ -107,11 +107,7 @@ def load_pairs(benchmark: str, data_root: str | os.PathLike, metadata_pkl: str |
         raise FileFormatError(f"{data_root}: data folder does not exist")
     if not metadata_pkl.is_file():
         raise FileFormatError(f"{metadata_pkl}: metadata file does not exist")
-    try:
-        with open(metadata_pkl, "rb") as f:
-            entries = pickle.load(f)
-    except Exception as exc:  # unpickling raises anything from EOFError to ModuleNotFoundError
-        raise FileFormatError(f"{metadata_pkl}: not a readable metadata pickle ({type(exc).__name__})") from None
+    entries = load_pickle(metadata_pkl, "metadata pickle")  # plain types and NumPy arrays only: runs no code
     keys = _KEYS["KITTI" if _is_kitti(benchmark) else "3DMatch"]
     if not isinstance(entries, list) or not entries:
         raise FileFormatError(f"{metadata_pkl}: expected a non-empty list of pair dicts")
