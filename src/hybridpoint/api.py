@@ -106,6 +106,32 @@ def default_device() -> torch.device:
     return torch.device("cuda" if torch.cuda.is_available() else "cpu")
 
 
+def resolve_device(device: str | torch.device | None) -> torch.device:
+    """``device`` as a torch.device that exists on this machine (None: :func:`default_device`).
+
+    Raises:
+        ConfigError: not a device name, or an accelerator this machine does not have (e.g. ``cuda:7``).
+    """
+    if device is None:
+        return default_device()
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError, ValueError):
+        raise ConfigError(f"unknown device '{device}' (use cpu, cuda or cuda:N)") from None
+    if dev.type == "cpu":
+        return dev
+    backend = getattr(torch, dev.type, None) if dev.type != "mps" else torch.backends.mps
+    if backend is None or not hasattr(backend, "is_available"):
+        raise ConfigError(f"unsupported device '{device}' (use cpu, cuda or cuda:N)")
+    if not backend.is_available():
+        raise ConfigError(f"device '{device}': {dev.type.upper()} is not available on this machine (use --device cpu)")
+    count = backend.device_count() if hasattr(backend, "device_count") else 1
+    if dev.index is not None and dev.index >= count:
+        raise ConfigError(f"device '{device}': this machine has {count} {dev.type.upper()} device"
+                          f"{'s' * (count != 1)} ({dev.type}:0 to {dev.type}:{count - 1})")
+    return dev
+
+
 def load_model(weights: str | Path | None = None, config: str | Path | Config | None = None,
                device: str | torch.device | None = None) -> HybridPoint:
     """A ready model in eval mode.
@@ -119,7 +145,7 @@ def load_model(weights: str | Path | None = None, config: str | Path | Config | 
             guessed from an official checkpoint's keys).
         device: ``cpu``, ``cuda``, ``cuda:1``...; default CUDA when available.
     """
-    device = torch.device(device) if device is not None else default_device()
+    device = resolve_device(device)
     if weights is None:
         from .weights import default_weights_path
 
@@ -143,7 +169,7 @@ def choose_model(src: Any, ref: Any, scale: float = 1.0) -> str:
 
 def shipped_model(name: str, device: str | torch.device | None = None) -> HybridPoint:
     """The shipped ``indoor`` / ``outdoor`` model, loaded once per process and device."""
-    dev = torch.device(device) if device is not None else default_device()
+    dev = resolve_device(device)
     key = (name, str(dev))
     if key not in _shipped:
         _shipped[key] = load_model(config=name, device=dev)
@@ -157,6 +183,7 @@ def prepare_cloud(points: Any, name: str, cfg: Config, voxelize: bool | str = "a
     Returns:
         (N, 3) float32 points for the model and the (3,) float64 offset that was subtracted.
     """
+    _check_scale_value(scale)
     pts = as_points(points, name=name)
     if scale != 1.0:
         pts = pts * scale
@@ -176,38 +203,74 @@ def prepare_cloud(points: Any, name: str, cfg: Config, voxelize: bool | str = "a
     return pts32, offset
 
 
+_UNIT_GUESSES = ((0.001, "millimetres"), (0.01, "centimetres"))
+
+
 def _check_scale(points: np.ndarray, name: str, cfg: Config) -> None:
+    """(N, 3) points in metres for this model? Otherwise say what was seen: a few far outliers, or a whole cloud
+    in other units (with the scales whose result fits the model)."""
     extent = float(np.max(points.max(0) - points.min(0)))
     coarse = cfg.pyramid.voxel_size(cfg.pyramid.num_stages - 1)
     if extent / coarse > 5000:
-        raise PointCloudError(
-            f"{name} spans {extent:.4g} units, {extent / coarse:.0f}× the model's coarsest voxel ({coarse} m): "
-            "are the units millimetres? pass scale=0.001 (CLI --scale 0.001), or use the outdoor model for large scenes")
+        raise PointCloudError(_too_large_message(points, name, extent, coarse))
     if extent < 2 * coarse:
         raise PointCloudError(
             f"{name} spans only {extent:.4g} units, less than two of the model's coarsest voxels ({coarse} m): "
             "is the scale right? pass a scale (CLI --scale) so that units are metres, or use the indoor model")
 
 
-MAX_EMBEDDING_BYTES = 4 * 2**30  # the (N, N, hidden) geometric embedding of one cloud
+def _too_large_message(points: np.ndarray, name: str, extent: float, coarse: float) -> str:
+    sample = points[::max(1, len(points) // 200_000)]
+    low, high = np.percentile(sample, [1, 99], axis=0)
+    margin = float(np.max(high - low))  # the bulk's box grown by its own size: a real scene never reaches past it
+    outlier = np.any((points < low - margin) | (points > high + margin), axis=1)
+    bulk = points[~outlier]
+    bulk_extent = float(np.max(bulk.max(0) - bulk.min(0))) if len(bulk) else 0.0
+    seen = f"{name} spans {extent:.4g} units, {extent / coarse:.0f}× the model's coarsest voxel ({coarse} m)"
+    if outlier.any() and 0 < bulk_extent <= 5000 * coarse:
+        far = points[np.argmax(np.abs(points - np.median(sample, axis=0)).max(axis=1))]
+        return (f"{seen}, but {int(outlier.sum())} far outlier point{'s' * (outlier.sum() != 1)} (e.g. at "
+                f"({', '.join(f'{v:.4g}' for v in far)})) make that extent: the other points span {bulk_extent:.4g} "
+                "units, so the units look right; remove the outliers")
+    fits = [(u, unit) for u, unit in _UNIT_GUESSES if 2 * coarse <= bulk_extent * u <= OUTDOOR_EXTENT[1]]
+    if not fits:
+        return (f"{seen}: too large for this model in metres, millimetres or centimetres; crop the scene, or use the "
+                "outdoor model (CLI --model outdoor) for large scenes")
+    integers = " integer-valued" if np.array_equal(sample, np.round(sample)) else ""
+    guesses = "; ".join(
+        f"as {unit} it spans {bulk_extent * u:.3g} m: pass scale={u:g} (CLI --scale {u:g})"
+        + (" with the outdoor model (--model outdoor)" if bulk_extent * u > OUTDOOR_EXTENT[0] else "")
+        for u, unit in fits)
+    return (f"{seen}: the whole{integers} cloud is that large, are the units {' or '.join(n for _, n in fits)}? "
+            f"{guesses}; or use the outdoor model for large scenes in metres")
 
 
-def _check_nodes(node_counts: np.ndarray, cfg: Config) -> None:
-    """A clear error instead of running out of memory when a cloud gives far too many nodes for the model."""
-    coarse = cfg.pyramid.voxel_size(cfg.pyramid.num_stages - 1)
-    for name, n in zip(("ref", "src"), node_counts):
-        need = 4.0 * int(n) ** 2 * cfg.transformer.hidden_dim
-        if need > MAX_EMBEDDING_BYTES:
-            raise PointCloudError(
-                f"{name} gives {int(n)} nodes on the model's {coarse:g} m coarsest grid; the geometric transformer "
-                f"would need ~{need / 2**30:.0f} GB: is it a large outdoor scan? use the outdoor model "
-                "(CLI --model outdoor), or check the units (--scale)")
+def _check_scale_value(scale: Any) -> None:
+    if isinstance(scale, bool) or not isinstance(scale, (int, float, np.integer, np.floating)):
+        raise ConfigError(f"scale must be a number, got {scale!r}")
+    if not (np.isfinite(scale) and scale > 0):
+        raise ConfigError(f"scale must be a finite number > 0 (e.g. 0.001 for millimetres), got {scale}")
+
+
+def _check_register_options(scale: Any, voxelize: Any, num_correspondences: Any, memory_limit: Any) -> None:
+    """ConfigError (one line) for option values ``register`` cannot honour."""
+    from .data.memory import parse_memory
+
+    _check_scale_value(scale)
+    if memory_limit is not None:
+        parse_memory(memory_limit)
+    if not (isinstance(voxelize, (bool, np.bool_)) or (isinstance(voxelize, str) and voxelize == "auto")):
+        raise ConfigError(f"voxelize must be True, False or 'auto', got {voxelize!r}")
+    if num_correspondences is not None and (
+            isinstance(num_correspondences, bool) or not isinstance(num_correspondences, (int, np.integer))
+            or num_correspondences < 1):
+        raise ConfigError(f"num_correspondences must be a positive integer or None, got {num_correspondences!r}")
 
 
 def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: str | torch.device | None = None,
              voxelize: bool | str = "auto", scale: float = 1.0, neighbor_limits: list[int] | None = None,
              num_correspondences: int | None = None, estimator: str = "lgr", ransac_iterations: int = 1000,
-             seed: int | None = 0) -> RegistrationResult:
+             seed: int | None = 0, memory_limit: int | str | None = None) -> RegistrationResult:
     """Register ``src`` onto ``ref``: the rigid transform that maps src into ref.
 
     Args:
@@ -222,11 +285,16 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
         num_correspondences: keep only the N highest-scoring correspondences for the returned set and for
             RANSAC (the paper evaluates with 1000).
         estimator: ``"lgr"`` (default) or ``"ransac"`` over the same correspondences.
+        memory_limit: refuse (PointCloudError) before building anything when the estimated memory exceeds this
+            (bytes or e.g. ``"8G"``; ``"off"`` disables); default ``$HYBRIDPOINT_MEMORY_LIMIT``, else 75 % of the
+            available memory (see :mod:`hybridpoint.data.memory`).
     Returns:
         a RegistrationResult; ``success`` is False (transform = identity) when no correspondence was found.
     """
+    from .data.memory import check_memory, check_nodes
     from .data.pyramid import build_pyramid
 
+    _check_register_options(scale, voxelize, num_correspondences, memory_limit)
     if model is None:
         src, ref = as_points(src, "src"), as_points(ref, "ref")  # read files once
         model = shipped_model(choose_model(src, ref, scale), device)
@@ -238,6 +306,7 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
     start = time.perf_counter()
     ref_pts, ref_off = prepare_cloud(ref, "ref", cfg, voxelize, scale)
     src_pts, src_off = prepare_cloud(src, "src", cfg, voxelize, scale)
+    check_memory([ref_pts, src_pts], cfg, memory_limit, dev)
     if neighbor_limits is None and cfg.pyramid.neighbor_limits is None:
         from .data.pyramid import calibrate_neighbor_limits
 
@@ -247,7 +316,7 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
         neighbor_limits = calibrate_neighbor_limits([[ref_pts, src_pts]], cfg)
     # upsampling[0] is computed by the reference but never read by the decoder.
     pyramid = build_pyramid([ref_pts, src_pts], cfg, neighbor_limits=neighbor_limits, full_upsampling=False)
-    _check_nodes(pyramid.lengths[-1], cfg)
+    check_nodes(pyramid.lengths[-1], pyramid.lengths[0], cfg, memory_limit, dev)
     batch = pyramid.to_torch(dev)
     timings["preprocess"] = time.perf_counter() - start
     with torch.inference_mode():
