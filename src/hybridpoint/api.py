@@ -227,21 +227,21 @@ def _too_large_message(points: np.ndarray, name: str, extent: float, coarse: flo
     bulk = points[~outlier]
     bulk_extent = float(np.max(bulk.max(0) - bulk.min(0))) if len(bulk) else 0.0
     seen = f"{name} spans {extent:.4g} units, {extent / coarse:.0f}× the model's coarsest voxel ({coarse} m)"
-    if outlier.any() and 0 < bulk_extent <= 5000 * coarse:
-        far = points[np.argmax(np.abs(points - np.median(sample, axis=0)).max(axis=1))]
-        return (f"{seen}, but {int(outlier.sum())} far outlier point{'s' * (outlier.sum() != 1)} (e.g. at "
-                f"({', '.join(f'{v:.4g}' for v in far)})) make that extent: the other points span {bulk_extent:.4g} "
-                "units, so the units look right; remove the outliers")
+    count = int(outlier.sum())
+    if count and 0 < bulk_extent <= 5000 * coarse:
+        rows = ", ".join(map(str, np.flatnonzero(outlier)[:3].tolist())) + (", ..." if count > 3 else "")
+        return (f"{seen}, but {count} far outlier point{'s make' if count != 1 else ' makes'} that extent (row{'s' * (count != 1)} "
+                f"{rows}): the other points span {bulk_extent:.4g} units, so the units look right; remove the "
+                "outliers")
     fits = [(u, unit) for u, unit in _UNIT_GUESSES if 2 * coarse <= bulk_extent * u <= OUTDOOR_EXTENT[1]]
     if not fits:
         return (f"{seen}: too large for this model in metres, millimetres or centimetres; crop the scene, or use the "
                 "outdoor model (CLI --model outdoor) for large scenes")
-    integers = " integer-valued" if np.array_equal(sample, np.round(sample)) else ""
     guesses = "; ".join(
         f"as {unit} it spans {bulk_extent * u:.3g} m: pass scale={u:g} (CLI --scale {u:g})"
         + (" with the outdoor model (--model outdoor)" if bulk_extent * u > OUTDOOR_EXTENT[0] else "")
         for u, unit in fits)
-    return (f"{seen}: the whole{integers} cloud is that large, are the units {' or '.join(n for _, n in fits)}? "
+    return (f"{seen}: the whole cloud is that large, are the units {' or '.join(n for _, n in fits)}? "
             f"{guesses}; or use the outdoor model for large scenes in metres")
 
 
