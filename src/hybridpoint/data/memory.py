@@ -33,7 +33,8 @@ DEFAULT_SHARE = 0.75  # of the memory available when register starts
 # transposed copy, float32 distances, two packed uint64 keys per pair); the rest covers the concurrent searches.
 _BYTES_PER_PAIR = 128
 # Ordered pairs within r ≈ _PAIR_FACTOR · Σ_v c_v² over voxels of side r (c_v points each): the ball of radius r
-# holds π (surfaces) to 4.19 (volumes) voxels' worth of points; 3.0-3.9 measured on scans, planes and volumes.
+# holds π (surfaces) to 4.19 (volumes) voxels' worth of points. Estimate / actual count: 0.93 (uniform cube) to
+# 1.23 (KITTI-like street sample) on the samples, 3DMatch fragments, an axis-aligned synthetic room and a plane.
 _PAIR_FACTOR = 3.5
 # Everything linear in the level-0 points (neighbour rows, features, KPConv blocks). Measured peaks of the room
 # sample upsampled 4x / 6x (150 k / 230 k points, voxelize=False): 0.84x / 0.85x of the estimate (linear + search).
@@ -116,7 +117,10 @@ def _pairs(sample: np.ndarray, n: int, radius: float) -> float:
     m = len(sample)
     if n == 0:
         return 0.0
-    sample_sq = float(np.square(_voxel_counts(sample, radius).astype(np.float64)).sum())
+    # A plane lying on a voxel boundary (a floor at z = 0) splits into two layers and halves Σ c²: the larger
+    # of two grids half a voxel apart never sees that.
+    sample_sq = max(float(np.square(_voxel_counts(sample + shift, radius).astype(np.float64)).sum())
+                    for shift in (0.0, np.float32(radius / 2)))
     sum_sq = sample_sq if m == n else (sample_sq - m) * n * n / (m * (m - 1.0))
     return max(_PAIR_FACTOR * sum_sq, float(n))
 
