@@ -7,10 +7,10 @@ import pytest
 import torch
 
 import hybridpoint
-from hybridpoint.errors import CheckpointError, PointCloudError
+from hybridpoint.errors import CheckpointError, ConfigError, FileFormatError, PointCloudError
 from hybridpoint.model.checkpoint import load_checkpoint
 from tests.conftest import PARITY, require
-from tests.helpers import room_pair, tiny_checkpoint
+from tests.helpers import room_cloud, room_pair, tiny_checkpoint
 
 
 @pytest.fixture(scope="module")
@@ -140,3 +140,87 @@ def test_corrupt_checkpoint(tmp_path):
     bad.write_bytes(b"\x00" * 100)
     with pytest.raises(CheckpointError, match="bad.safetensors"):
         hybridpoint.load_model(weights=bad)
+
+
+@pytest.mark.parametrize("kwargs,needle", [
+    ({"scale": float("nan")}, "scale"), ({"scale": float("inf")}, "scale"), ({"scale": -1.0}, "scale"),
+    ({"scale": 0}, "scale"), ({"scale": "0.001"}, "scale"), ({"scale": True}, "scale"),
+    ({"num_correspondences": 0}, "num_correspondences"), ({"num_correspondences": -5}, "num_correspondences"),
+    ({"num_correspondences": 2.5}, "num_correspondences"), ({"num_correspondences": True}, "num_correspondences"),
+    ({"voxelize": "yes"}, "voxelize"), ({"voxelize": None}, "voxelize"), ({"memory_limit": "lots"}, "memory limit"),
+])
+def test_invalid_options_are_config_errors(tiny_model, kwargs, needle):
+    src, ref, _ = room_pair(0)
+    with pytest.raises(ConfigError) as err:
+        hybridpoint.register(src, ref, tiny_model, **kwargs)
+    assert needle in str(err.value) and "\n" not in str(err.value)
+
+
+def test_five_million_points_without_voxelize_fail_fast(tiny_model, monkeypatch):
+    """The issue's case: 5 M points with voxelize=False used to pass 8 GB of RSS; now a one-line refusal before
+    anything is built (traced peak well under the ~2 TB the search would need)."""
+    import tracemalloc
+
+    monkeypatch.delenv("HYBRIDPOINT_MEMORY_LIMIT", raising=False)
+    ref = room_cloud(0)
+    rng = np.random.default_rng(0)
+    dense = ref[rng.integers(0, len(ref), 5_000_000)] + rng.normal(0, 0.01, (5_000_000, 3))
+    tracemalloc.start()
+    try:
+        with pytest.raises(PointCloudError) as err:
+            hybridpoint.register(dense, dense, tiny_model, voxelize=False)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    message = str(err.value)
+    assert "\n" not in message and "neighbour search" in message and "voxelize" in message
+    assert peak < 2 * 2**30, peak
+
+
+def test_memory_limit_argument_and_environment(tiny_model, monkeypatch):
+    src, ref, _ = room_pair(0)
+    monkeypatch.delenv("HYBRIDPOINT_MEMORY_LIMIT", raising=False)
+    with pytest.raises(PointCloudError, match="memory_limit"):
+        hybridpoint.register(src, ref, tiny_model, memory_limit="1M")
+    monkeypatch.setenv("HYBRIDPOINT_MEMORY_LIMIT", "1M")
+    with pytest.raises(PointCloudError, match="HYBRIDPOINT_MEMORY_LIMIT"):
+        hybridpoint.register(src, ref, tiny_model)
+
+
+def test_units_hint_tells_an_outlier_from_millimetres(tiny_model):
+    src, ref, _ = room_pair(0)
+    far = ref.copy()
+    far[7] = [1e9, 0.0, 0.0]
+    with pytest.raises(PointCloudError) as err:
+        hybridpoint.register(src, far, tiny_model)
+    assert "1 far outlier" in str(err.value) and "row 7" in str(err.value) and "millimetres" not in str(err.value)
+    with pytest.raises(PointCloudError) as err:
+        hybridpoint.register(src * 1000, ref * 1000, tiny_model)
+    message = str(err.value)
+    assert "outlier" not in message and "as millimetres it spans 3" in message and "--scale 0.001" in message
+
+
+def test_crafted_pth_runs_nothing_through_register(tiny_model, tmp_path):
+    import os
+
+    class Payload:
+        def __reduce__(self):
+            return os.system, (f"touch '{tmp_path / 'marker'}'",)
+
+    torch.save({"points": np.random.rand(100, 3), "x": Payload()}, tmp_path / "evil.pth")
+    _, ref, _ = room_pair(0)
+    for model in (tiny_model, None):
+        with pytest.raises(FileFormatError, match="refused to unpickle"):
+            hybridpoint.register(tmp_path / "evil.pth", ref, model)
+    assert not (tmp_path / "marker").exists()
+
+
+def test_devices_the_machine_lacks_are_config_errors():
+    from hybridpoint.api import resolve_device
+
+    assert resolve_device("cpu") == torch.device("cpu")
+    with pytest.raises(ConfigError, match="unknown device"):
+        resolve_device("gpu-please")
+    if torch.cuda.device_count() < 8:
+        with pytest.raises(ConfigError, match="cuda:7"):
+            hybridpoint.load_model(device="cuda:7")

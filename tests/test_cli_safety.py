@@ -1,0 +1,59 @@
+"""The CLI with hostile or mistaken input (issue #13): crafted files run nothing, bad options are one line, exit 2."""
+
+from __future__ import annotations
+
+import os
+import pickle
+
+import numpy as np
+import pytest
+import torch
+
+from hybridpoint.data.io import write_points
+from tests.helpers import room_pair
+from tests.test_cli import assert_one_line_error, run
+
+
+class _Payload:
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return os.system, (f"touch '{self.marker}'",)
+
+
+@pytest.fixture(scope="module")
+def hostile(tmp_path_factory):
+    d = tmp_path_factory.mktemp("hostile")
+    src, ref, _ = room_pair(0)
+    write_points(d / "src.ply", src)
+    write_points(d / "ref.ply", ref)
+    torch.save({"points": np.random.rand(100, 3), "x": _Payload(d / "marker")}, d / "evil.pth")
+    with open(d / "evil.pkl", "wb") as f:
+        pickle.dump([{"scene_name": "a", "x": _Payload(d / "marker")}], f)
+    (d / "data").mkdir()
+    return d
+
+
+@pytest.mark.parametrize("args", [
+    ["register", "{d}/evil.pth", "{d}/ref.ply", "--device", "cpu"],
+    ["inspect", "{d}/evil.pth"],
+    ["evaluate", "-b", "3DMatch", "--data", "{d}/data", "--metadata", "{d}/evil.pkl", "-o", "{d}/out",
+     "--device", "cpu"],
+])
+def test_crafted_files_run_nothing(hostile, args):
+    proc = run(*[a.format(d=hostile) for a in args])
+    assert_one_line_error(proc, "refused to unpickle", "posix.system" if os.name == "posix" else "system")
+    assert not (hostile / "marker").exists()
+
+
+@pytest.mark.parametrize("value", ["nan", "inf", "-1", "0"])
+def test_bad_scale_is_one_line(hostile, value):
+    proc = run("register", hostile / "src.ply", hostile / "ref.ply", "--scale", value, "--device", "cpu")
+    assert_one_line_error(proc, "scale must be a finite number > 0")
+
+
+@pytest.mark.skipif(torch.cuda.device_count() >= 8, reason="this machine has a cuda:7")
+def test_missing_cuda_device_is_one_line(hostile):
+    proc = run("register", hostile / "src.ply", hostile / "ref.ply", "--device", "cuda:7")
+    assert_one_line_error(proc, "cuda:7")
