@@ -1,6 +1,10 @@
 """The ``hybridpoint`` command line. Results go to stdout, logs to stderr.
 
-Exit codes: 0 success, 1 registration ran but failed its own checks, 2 user error (bad file, bad option).
+Exit codes: 0 success; 1 a registration ran but failed its own checks; 2 a user error (bad file, bad option; a
+one-line message, nothing done); 3 ``register-many``: some rows errored (they are retried on the next run).
+
+Importing this module does not import torch: every command imports what it needs when it runs, so that
+``hybridpoint --help`` and ``--version`` answer at once.
 """
 
 from __future__ import annotations
@@ -8,19 +12,36 @@ from __future__ import annotations
 import csv
 import json
 import logging
+import os
+import re
 import sys
 import warnings
 from pathlib import Path
-from typing import Optional
+from typing import Any, Optional
 
 import typer
 
 from .errors import HybridPointError
-from .evaluation.benchmark import evaluate_command
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
-                  help="Register partially overlapping 3D point clouds with HybridPoint.")
+EXIT_CODES = ("Exit codes: 0 success, 1 a registration ran but failed its own checks, 2 a user error (one line, "
+              "nothing done), 3 register-many: some rows errored (rerun to retry them).")
+app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False)
 log = logging.getLogger("hybridpoint")
+
+
+def _version(value: bool) -> None:
+    if value:
+        from . import __version__
+
+        typer.echo(f"hybridpoint {__version__}")
+        raise typer.Exit()
+
+
+@app.callback(help=f"Register partially overlapping 3D point clouds with HybridPoint. {EXIT_CODES}")
+def _root(version: bool = typer.Option(False, "--version", is_eager=True, callback=_version,
+                                       help="Print the version and exit.")) -> None:
+    pass
+
 
 WeightsOpt = typer.Option(None, "--weights", "-w", help="Checkpoint: official .pth.tar or our .safetensors "
                           "(default: the shipped model).")
@@ -31,10 +52,59 @@ ModelOpt = typer.Option(None, "--model", "-m", help="Shipped model: indoor or ou
 DeviceOpt = typer.Option(None, "--device", help="cpu, cuda, cuda:1 ... (default: CUDA when available).")
 ScaleOpt = typer.Option(1.0, "--scale", help="Multiply coordinates by this first (0.001 for millimetres).")
 
+TRANSFORM_OUTPUTS = (".txt", ".npy", ".json", ".log")
+
 
 def _fail(message: str, code: int = 2) -> None:
     typer.echo(f"hybridpoint: error: {message}", err=True)
     raise typer.Exit(code)
+
+
+# ------------------------------------------------------------------------------- checks before any work
+
+
+def _check_output(path: Optional[Path], what: str, suffixes: tuple[str, ...]) -> None:
+    """An output file we can write: a known extension, an existing parent folder, not a folder itself."""
+    if path is None:
+        return
+    if path.is_dir():
+        _fail(f"{path}: {what} is a directory; name a file (e.g. {path / ('out' + suffixes[0])})")
+    if path.suffix.lower() not in suffixes:
+        _fail(f"{path}: {what} must end in {', '.join(suffixes)}")
+    if not path.parent.is_dir():
+        _fail(f"{path}: {what} folder {path.parent} does not exist (create it first)")
+    if path.exists() and not os.access(path, os.W_OK):
+        _fail(f"{path}: {what} is not writable")
+
+
+def _check_plotly() -> None:
+    try:
+        import plotly.graph_objects  # noqa: F401
+    except ImportError:
+        _fail("--html needs plotly, which is not installed: pip install plotly (or hybridpoint[html])")
+
+
+def _check_device(device: Optional[str]) -> None:
+    """A device torch knows and this machine has (a mistyped or absent GPU is a user error, not a traceback)."""
+    if device is None:
+        return
+    import torch
+
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, ValueError):
+        _fail(f"unknown device '{device}' (use cpu, cuda or cuda:N)")
+    if dev.type == "cuda":
+        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        if count == 0:
+            _fail(f"--device {device}: CUDA is not available on this machine (use --device cpu)")
+        if dev.index is not None and dev.index >= count:
+            _fail(f"--device {device}: this machine has {count} CUDA device(s) (cuda:0 ... cuda:{count - 1})")
+    elif dev.type not in ("cpu", "mps"):
+        _fail(f"unsupported device '{device}' (use cpu, cuda or cuda:N)")
+
+
+# ------------------------------------------------------------------------------------------ models
 
 
 def _model(weights, config, model_name, device):
@@ -63,7 +133,7 @@ def _write_transform(path: Path, result) -> None:
     write_transform(path, result.transform, extra=extra if path.suffix == ".json" else None)
 
 
-@app.command()
+@app.command(epilog=EXIT_CODES)
 def register(
     src: Path = typer.Argument(..., help="Source cloud (moved onto the reference)."),
     ref: Path = typer.Argument(..., help="Reference (target) cloud."),
@@ -73,8 +143,9 @@ def register(
     device: Optional[str] = DeviceOpt,
     scale: float = ScaleOpt,
     output: Optional[Path] = typer.Option(None, "--output", "-o", help="Write the 4x4 transform (.txt, .npy, .json, "
-                                          "or a 3DMatch-style .log)."),
-    picture: Optional[Path] = typer.Option(None, "--picture", help="Write a before/after PNG."),
+                                          "or a 3DMatch-style .log); the folder must exist."),
+    picture: Optional[Path] = typer.Option(None, "--picture", help="Write a before/after .png (the folder must "
+                                           "exist)."),
     estimator: str = typer.Option("lgr", help="lgr (default) or ransac over the same correspondences."),
     as_json: bool = typer.Option(False, "--json", help="Print a JSON result instead of the matrix."),
 ) -> None:
@@ -82,6 +153,9 @@ def register(
 
     Example: hybridpoint register scan2.ply scan1.ply -o T.txt --picture aligned.png
     """
+    _check_output(output, "--output", TRANSFORM_OUTPUTS)
+    _check_output(picture, "--picture", (".png",))
+    _check_device(device)
     from .api import register as run_register
 
     net = _model(weights, config, model, device)
@@ -110,35 +184,191 @@ def _picture(src, ref, result, path: Path, scale: float) -> None:
                    title=f"{Path(str(src)).name} → {Path(str(ref)).name}")
 
 
+# ------------------------------------------------------------------------------------------ register-many
+
+
+def _canonical(path: str) -> str:
+    """The absolute path with symlinks and ``..`` resolved: one spelling per file."""
+    return os.path.realpath(path)
+
+
+def _identity(path: str) -> Optional[tuple[int, int]]:
+    """``(st_dev, st_ino)`` of an existing file: the same file under another name (hard link, bind mount)."""
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None
+    return st.st_dev, st.st_ino
+
+
+def _read_text(path: Path, what: str) -> str:
+    try:
+        data = path.read_bytes()
+    except IsADirectoryError:
+        raise HybridPointError(f"{path}: {what} is a directory") from None
+    except OSError as exc:
+        raise HybridPointError(f"{path}: cannot read the {what} ({exc.strerror})") from None
+    try:
+        text = data.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise HybridPointError(f"{path}: the {what} is not UTF-8 text (byte 0x{data[exc.start]:02x} at offset "
+                               f"{exc.start}); save it as UTF-8") from None
+    if "\0" in text:
+        raise HybridPointError(f"{path}: the {what} is a binary file, not text")
+    return text
+
+
 def _read_pairs(pairs: Path) -> list[dict]:
-    """A CSV with columns ref,src[,transform] or a folder of scans (each registered onto the previous one)."""
+    """A CSV with columns ref,src[,transform] or a folder of scans (each registered onto the previous one).
+
+    Paths come back canonical (absolute, symlinks resolved); relative ones are relative to the CSV's folder.
+    """
     from .data.io import POINT_READ_FORMATS
 
     if pairs.is_dir():
         files = sorted(p for p in pairs.iterdir() if p.suffix.lower() in POINT_READ_FORMATS)
         if len(files) < 2:
             raise HybridPointError(f"{pairs}: needs at least two point-cloud files to form pairs")
-        return [{"ref": str(a), "src": str(b)} for a, b in zip(files[:-1], files[1:])]
+        return [{"ref": _canonical(str(a)), "src": _canonical(str(b))} for a, b in zip(files[:-1], files[1:])]
+    text = _read_text(pairs, "pair list")
     try:
-        with open(pairs, newline="") as f:
-            rows = list(csv.DictReader(f))
-    except OSError as exc:
-        raise HybridPointError(f"{pairs}: cannot read the pair list ({exc.strerror})") from None
+        rows = list(csv.DictReader(text.splitlines()))
+    except csv.Error as exc:
+        raise HybridPointError(f"{pairs}: not a readable CSV ({exc})") from None
     if not rows or not {"ref", "src"} <= set(rows[0]):
         raise HybridPointError(f"{pairs}: a pair CSV needs a header with columns 'ref' and 'src'")
-    for row in rows:
+    for n, row in enumerate(rows, start=2):
         for key in ("ref", "src"):
+            if not row.get(key):
+                raise HybridPointError(f"{pairs}: line {n} has no '{key}' path")
             p = Path(row[key])
-            row[key] = str(p if p.is_absolute() else pairs.parent / p)
+            row[key] = _canonical(str(p if p.is_absolute() else pairs.parent / p))
     return rows
 
 
-@app.command("register-many")
+class Results:
+    """The JSON-lines output of ``register-many``, opened for one run.
+
+    On open: a torn last line (no newline: the previous run was killed mid-write) is dropped, or kept with its
+    newline when it is a whole record; any other line that is not a JSON object with ``ref`` and ``src`` is refused
+    (not our file). Records that errored are dropped for the pairs of this run (they are retried), so no pair has
+    two lines. Appends write one whole line per ``os.write``, then fsync: a kill leaves at most a torn last line,
+    which the next open repairs.
+    """
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.records: list[dict] = []
+        self.torn = False
+        if not path.exists():
+            return
+        text = _read_text(path, "results file")
+        lines = text.split("\n")
+        last = lines.pop()  # "" when the file ends with a newline
+        for n, line in enumerate(lines, start=1):
+            if line.strip():
+                self.records.append(self._parse(line, n))
+        if last.strip():
+            self.torn = True
+            try:
+                self.records.append(self._parse(last, len(lines) + 1))
+            except HybridPointError:
+                pass
+
+    def _parse(self, line: str, n: int) -> dict:
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            raise HybridPointError(f"{self.path}: line {n} is not JSON; not a register-many results file "
+                                   "(choose another --output, or delete that line)") from None
+        if not isinstance(rec, dict) or not isinstance(rec.get("ref"), str) or not isinstance(rec.get("src"), str):
+            raise HybridPointError(f"{self.path}: line {n} is not a JSON object with 'ref' and 'src'; not a "
+                                   "register-many results file (choose another --output)")
+        return rec
+
+    @staticmethod
+    def keys(ref: str, src: str) -> list[tuple]:
+        """The keys a pair is known by: canonical paths, and file identities when both files exist."""
+        out: list[tuple] = [(_canonical(ref), _canonical(src))]
+        ids = (_identity(ref), _identity(src))
+        if None not in ids:
+            out.append(ids)
+        return out
+
+    def prepare(self, rows: list[dict]) -> tuple[set, int]:
+        """Rewrite the file when needed (torn line, errored records of ``rows``); the keys done and the number of
+        errored rows to retry."""
+        wanted = {k for row in rows for k in self.keys(row["ref"], row["src"])}
+        kept, retried, done = [], 0, set()
+        for rec in self.records:
+            rec_keys = self.keys(rec["ref"], rec["src"])
+            if "error" in rec and any(k in wanted for k in rec_keys):
+                retried += 1
+                continue
+            kept.append(rec)
+            if "error" not in rec:
+                done.update(rec_keys)
+        if self.torn or len(kept) != len(self.records):
+            from .data.io import atomic_write
+
+            with atomic_write(self.path, "w") as f:
+                f.writelines(json.dumps(rec) + "\n" for rec in kept)
+            self.records = kept
+        return done, retried
+
+    def append(self, rec: dict) -> str:
+        line = json.dumps(rec)
+        data = (line + "\n").encode("utf-8")
+        fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o666)
+        try:
+            written = os.write(fd, data)
+            while written < len(data):  # a short write (rare: signals, full disk) goes on where it stopped
+                written += os.write(fd, data[written:])
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        self.records.append(rec)
+        return line
+
+
+class _Lock:
+    """An exclusive, non-blocking ``flock`` on ``<output>.lock`` for the duration of a run."""
+
+    def __init__(self, output: Path):
+        self.path = Path(_canonical(str(output)) + ".lock")
+        self.fd: Optional[int] = None
+
+    def __enter__(self) -> "_Lock":
+        try:
+            import fcntl
+        except ImportError:  # not POSIX: no lock (documented)
+            return self
+        try:
+            self.fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o666)
+        except OSError as exc:
+            raise HybridPointError(f"{self.path}: cannot create the lock file ({exc.strerror})") from None
+        try:
+            fcntl.flock(self.fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(self.fd)
+            self.fd = None
+            raise HybridPointError(f"another register-many is writing {self.path.with_suffix('')} (it holds "
+                                   f"{self.path}); wait for it to finish, or choose another --output") from None
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        if self.fd is not None:
+            os.close(self.fd)  # closing releases the lock; the file stays (removing it would race)
+
+
+@app.command("register-many", epilog=EXIT_CODES)
 def register_many(
     pairs: Path = typer.Argument(..., help="CSV with columns ref,src (relative to the CSV) or a folder of scans."),
-    output: Path = typer.Option(..., "--output", "-o", help="JSON-lines results; existing lines are kept (resume)."),
+    output: Path = typer.Option(..., "--output", "-o", help="JSON-lines results (.jsonl); existing lines are kept "
+                                "and their pairs skipped (resume); rows that errored are retried."),
     log: Optional[Path] = typer.Option(None, "--log", help="Also write all transforms as a 3DMatch-style .log "
-                                       "(files numbered in order of first appearance)."),
+                                       "(fragment ids from cloud_bin_N file names, else numbered in order of first "
+                                       "appearance)."),
     weights: Optional[Path] = WeightsOpt,
     config: Optional[str] = ConfigOpt,
     model: Optional[str] = ModelOpt,
@@ -147,68 +377,118 @@ def register_many(
 ) -> None:
     """Register many pairs with one model, one JSON line per pair; rerun to resume after an interruption.
 
+    One run at a time per output (a second one is refused). Exit code 3 when some rows errored (a missing or
+    unreadable file): fix them and rerun, only those rows run again. Exit code 1 when some registration failed
+    its own checks.
+
     Example: hybridpoint register-many pairs.csv -o results.jsonl
     """
+    if output.is_dir():
+        _fail(f"{output}: --output is a directory; name a file (e.g. {output / 'results.jsonl'})")
+    if not output.parent.is_dir():
+        _fail(f"{output}: --output folder {output.parent} does not exist (create it first)")
+    _check_output(log, "--log", (".log",))
+    _check_device(device)
+    rows = _read_pairs(pairs)
+    with _Lock(output):
+        results = Results(output)
+        done, retried = results.prepare(rows)
+        counts = _run_pairs(rows, results, done, weights, config, model, device, scale)
+        if log is not None:
+            _write_pairs_log(log, results.records)
+    states = [_state(results, row) for row in rows]
+    typer.echo(f"{counts['ok']} registered, {counts['failed']} failed, {counts['errors']} errors, {retried} retried, "
+               f"{counts['skipped']} already done (skipped); results in {output}", err=True)
+    if "error" in states:
+        raise typer.Exit(3)
+    if "failed" in states:
+        raise typer.Exit(1)
+
+
+def _run_pairs(rows: list[dict], results: Results, done: set, weights, config, model, device,
+               scale: float) -> dict[str, int]:
     from tqdm import tqdm
 
+    counts = dict(ok=0, failed=0, errors=0, skipped=0)
+    todo = []
+    for row in rows:
+        keys = Results.keys(row["ref"], row["src"])
+        if any(k in done for k in keys):
+            counts["skipped"] += 1
+        else:
+            done.update(keys)  # a pair listed twice runs once
+            todo.append(row)
+    if not todo:
+        return counts
     from .api import register as run_register
 
-    rows = _read_pairs(pairs)
-    done = set()
-    if output.exists():
-        for line in output.read_text().splitlines():
-            try:
-                rec = json.loads(line)
-                done.add((rec["ref"], rec["src"]))
-            except (json.JSONDecodeError, KeyError):
-                continue
     net = _model(weights, config, model, device)
-    ok = failed = errors = 0
-    with open(output, "a") as out:
-        for row in tqdm(rows, desc="pairs", unit="pair", file=sys.stderr):
-            if (row["ref"], row["src"]) in done:
-                continue
-            try:
-                result = run_register(row["src"], row["ref"], net, scale=scale, device=device)
-                rec = {"ref": row["ref"], "src": row["src"], **result.to_dict()}
-                ok += result.success
-                failed += not result.success
-            except HybridPointError as exc:
-                rec = {"ref": row["ref"], "src": row["src"], "success": False, "error": str(exc)}
-                errors += 1
-            line = json.dumps(rec)
-            out.write(line + "\n")
-            out.flush()
-            typer.echo(line)
-    if log is not None:
-        _write_pairs_log(log, output)
-    typer.echo(f"{ok} registered, {failed} failed, {errors} errors, {len(done)} already done (skipped)", err=True)
+    for row in tqdm(todo, desc="pairs", unit="pair", file=sys.stderr, disable=None):
+        try:
+            result = run_register(row["src"], row["ref"], net, scale=scale, device=device)
+            rec = {"ref": row["ref"], "src": row["src"], **result.to_dict()}
+            counts["ok" if result.success else "failed"] += 1
+        except HybridPointError as exc:
+            rec = {"ref": row["ref"], "src": row["src"], "success": False, "error": str(exc)}
+            counts["errors"] += 1
+        typer.echo(results.append(rec))
+    return counts
 
 
-def _write_pairs_log(path: Path, results: Path) -> None:
+def _state(results: Results, row: dict) -> str:
+    """'ok', 'failed' or 'error' for a pair of this run, from its (last) record."""
+    keys = set(Results.keys(row["ref"], row["src"]))
+    state = "error"
+    for rec in results.records:
+        if keys & set(Results.keys(rec["ref"], rec["src"])):
+            state = "error" if "error" in rec else ("ok" if rec.get("success", True) else "failed")
+    return state
+
+
+_FRAGMENT_ID = re.compile(r"cloud_bin_(\d+)$")
+
+
+def _fragment_ids(paths: list[str]) -> Optional[dict[str, int]]:
+    """Fragment ids parsed from ``cloud_bin_N`` file names, when every file has one and no two share it."""
+    ids: dict[str, int] = {}
+    for p in paths:
+        m = _FRAGMENT_ID.search(Path(p).stem)
+        if m is None:
+            return None
+        ids[p] = int(m.group(1))
+    return ids if len(set(ids.values())) == len(ids) else None
+
+
+def _write_pairs_log(path: Path, records: list[dict]) -> None:
     import numpy as np
 
     from .evaluation.logs import LogEntry, write_log
 
-    records = [json.loads(line) for line in results.read_text().splitlines() if line.strip()]
-    ids: dict[str, int] = {}
-    for rec in records:
-        for key in ("ref", "src"):
-            ids.setdefault(rec[key], len(ids))
-    entries = [LogEntry(ids[r["ref"]], ids[r["src"]], len(ids), np.array(r["transform"]))
+    paths = list(dict.fromkeys(r[key] for r in records for key in ("ref", "src")))
+    ids = _fragment_ids(paths)
+    if ids is None:
+        ids = {p: i for i, p in enumerate(paths)}
+        typer.echo(f"hybridpoint: {path}: file names are not all distinct cloud_bin_N, fragments renumbered 0..."
+                   f"{len(ids) - 1} in order of first appearance", err=True)
+    n = max(ids.values()) + 1 if ids else 0
+    entries = [LogEntry(ids[r["ref"]], ids[r["src"]], n, np.array(r["transform"]))
                for r in records if "transform" in r]
     write_log(path, entries)
 
 
-@app.command()
+# ------------------------------------------------------------------------------------------ pictures
+
+
+@app.command(epilog=EXIT_CODES)
 def visualize(
     src: Path = typer.Argument(..., help="Source cloud."),
     ref: Path = typer.Argument(..., help="Reference cloud."),
     transform: Optional[Path] = typer.Option(None, "--transform", "-t", help="4x4 transform (src→ref); "
                                              "default: register now."),
-    output: Optional[Path] = typer.Option(None, "--output", "-o", help="Before/after PNG."),
-    correspondences: Optional[Path] = typer.Option(None, "--correspondences", help="Correspondence PNG."),
-    html: Optional[Path] = typer.Option(None, "--html", help="One self-contained interactive HTML file."),
+    output: Optional[Path] = typer.Option(None, "--output", "-o", help="Before/after .png."),
+    correspondences: Optional[Path] = typer.Option(None, "--correspondences", help="Correspondence .png."),
+    html: Optional[Path] = typer.Option(None, "--html", help="One self-contained interactive .html file (needs "
+                                        "plotly)."),
     show: bool = typer.Option(False, "--show", help="Open an interactive Open3D window."),
     weights: Optional[Path] = WeightsOpt,
     config: Optional[str] = ConfigOpt,
@@ -220,10 +500,16 @@ def visualize(
 
     Example: hybridpoint visualize src.ply ref.ply --html result.html -o aligned.png
     """
-    from .data.io import as_points, read_transform
-
     if not any([output, correspondences, html, show]):
         _fail("nothing to do: give --output, --correspondences, --html or --show")
+    _check_output(output, "--output", (".png",))
+    _check_output(correspondences, "--correspondences", (".png",))
+    _check_output(html, "--html", (".html",))
+    if html is not None:
+        _check_plotly()
+    _check_device(device)
+    from .data.io import as_points, read_transform
+
     ref_pts, src_pts = as_points(ref, "ref"), as_points(src, "src")
     result = None
     if transform is not None and correspondences is None and html is None:
@@ -231,8 +517,9 @@ def visualize(
     else:
         from .api import register as run_register
 
+        T = read_transform(transform) if transform is not None else None  # a bad file fails before the work
         result = run_register(src, ref, _model(weights, config, model, device), scale=scale, device=device)
-        T = read_transform(transform) if transform is not None else result.transform
+        T = T if T is not None else result.transform
     inliers = result.inlier_mask if result is not None else None
     if output is not None:
         from .visualization.plots import plot_alignment
@@ -258,27 +545,63 @@ def visualize(
         show_window(ref_pts, src_pts, T)
 
 
-@app.command()
+def _inspect_config(weights: Optional[Path], config: Optional[str], model_name: Optional[str], cloud: Path,
+                    scale: float):
+    """The config of the model ``register`` would use on this cloud: ``--weights``' own, ``--model`` / a shipped
+    name, a preset or config.json, else the shipped model chosen from the cloud's extent."""
+    from .config import get_config
+    from .weights import MODELS
+
+    if weights is not None:
+        from .model.checkpoint import load_checkpoint
+
+        return load_checkpoint(weights, config=config).cfg
+    name = model_name if model_name is not None else (config if config in MODELS else None)
+    if name is not None and name not in MODELS:
+        _fail(f"unknown model '{name}' (use {' or '.join(MODELS)})")
+    if name is None and config is not None:
+        return get_config(config)
+    if name is None:
+        from .api import choose_model
+
+        name = choose_model(cloud, cloud, scale)
+    from .model.checkpoint import read_state_dict
+    from .weights import default_weights_path
+
+    embedded = read_state_dict(default_weights_path(name))[1]
+    return embedded if embedded is not None else get_config(name)
+
+
+@app.command(epilog=EXIT_CODES)
 def inspect(
     cloud: Path = typer.Argument(..., help="A point cloud."),
-    config: str = typer.Option("3dmatch", "--config", "-c", help="Preset or config.json (sampler constants)."),
-    output: Optional[Path] = typer.Option(None, "--output", "-o", help="Coloured .ply of the nodes "
-                                          "(red salient, blue non-salient)."),
+    weights: Optional[Path] = WeightsOpt,
+    config: Optional[str] = typer.Option(None, "--config", "-c", help="Preset, config.json or shipped model name "
+                                         "(indoor, outdoor) whose sampler constants to use."),
+    model: Optional[str] = ModelOpt,
+    output: Optional[Path] = typer.Option(None, "--output", "-o", help="Coloured .ply (or other point format) of "
+                                          "the nodes (red salient, blue non-salient)."),
     picture: Optional[Path] = typer.Option(None, "--picture", help="PNG of the nodes over the cloud."),
     scale: float = ScaleOpt,
     as_json: bool = typer.Option(False, "--json", help="Print JSON."),
 ) -> None:
     """The hybrid nodes of one cloud: how many salient and non-salient points, as a .ply and a picture.
 
+    The model is chosen as ``register`` does (outdoor for 30-1000 m scenes, else indoor) unless --model,
+    --config or --weights names one.
+
     Example: hybridpoint inspect scan.ply -o nodes.ply --picture nodes.png
     """
+    from .data.io import POINT_WRITE_FORMATS
+
+    _check_output(output, "--output", POINT_WRITE_FORMATS)
+    _check_output(picture, "--picture", (".png",))
     import numpy as np
 
     from .api import prepare_cloud
-    from .config import get_config
     from .data.hybrid import cloud_nodes
 
-    cfg = get_config(config)
+    cfg = _inspect_config(weights, config, model, cloud, scale)
     pts, offset = prepare_cloud(cloud, str(cloud), cfg, "auto", scale)
     nodes, num_salient, num_grid = cloud_nodes(pts, cfg)
     nodes64 = nodes.astype(np.float64) + offset
@@ -294,18 +617,32 @@ def inspect(
 
         plot_nodes(pts.astype(np.float64) + offset, nodes64, num_salient, picture, title=cloud.name)
     info = {"cloud": str(cloud), "points": int(len(pts)), "superpoints": int(num_grid), "nodes": int(len(nodes)),
-            "salient": int(num_salient), "nonsalient": int(len(nodes) - num_salient), "mode": cfg.sampler.node_mode}
+            "salient": int(num_salient), "nonsalient": int(len(nodes) - num_salient), "mode": cfg.sampler.node_mode,
+            "voxel_size": float(cfg.pyramid.init_voxel_size)}
     if as_json:
         typer.echo(json.dumps(info))
     else:
         typer.echo(f"{info['points']} points → {info['nodes']} {info['mode']} nodes: {info['salient']} salient, "
-                   f"{info['nonsalient']} non-salient ({info['superpoints']} grid superpoints)")
+                   f"{info['nonsalient']} non-salient ({info['superpoints']} grid superpoints, "
+                   f"{info['voxel_size']:g} m input voxels)")
 
 
-app.command("evaluate")(evaluate_command)
+# ------------------------------------------------------------------------------------------ evaluation
 
 
-@app.command("evaluate-logs")
+@app.command("evaluate", add_help_option=False, help="Evaluate a model on 3DMatch / 3DLoMatch / KITTI with the "
+             "paper's protocol; print the tables.",
+             context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
+def evaluate(ctx: typer.Context) -> None:
+    # The real command lives in evaluation.benchmark, which imports torch: it is parsed only when it runs.
+    from .evaluation.benchmark import evaluate_command
+
+    sub = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
+    sub.command("evaluate", epilog=EXIT_CODES)(evaluate_command)
+    sub(args=ctx.args, prog_name=ctx.command_path)
+
+
+@app.command("evaluate-logs", epilog=EXIT_CODES)
 def evaluate_logs(
     gt_dir: Path = typer.Argument(..., help="Benchmark folder with <scene>/gt.log and gt.info."),
     est_dir: Path = typer.Argument(..., help="Folder with <scene>/est.log."),
@@ -327,10 +664,36 @@ def evaluate_logs(
     typer.echo(f"{'mean over scenes':45s} RR {100 * summary['registration_recall']:6.2f} %")
 
 
-@app.command()
+# ------------------------------------------------------------------------------------------ training
+
+TRAIN_DATASETS = ("3dmatch", "kitti", "csv", "synthetic-indoor", "synthetic-outdoor")
+RUN_FILES = ("history.jsonl", "last", "last.old", ".last.tmp")
+
+
+def _check_run_folder(output: Path, resume: bool, overwrite: bool) -> None:
+    """Never clobber a run: an existing one needs --resume (continue) or --overwrite (start again)."""
+    if resume and overwrite:
+        _fail("--resume and --overwrite exclude each other (continue the run, or start it again)")
+    if output.exists() and not output.is_dir():
+        _fail(f"{output}: --output must be a run folder, not a file")
+    found = [name for name in RUN_FILES if (output / name).exists()]
+    if resume and not any(name in found for name in ("last", "last.old")):
+        _fail(f"{output}: no checkpoint to resume from (expected {output / 'last'}); drop --resume to start a run")
+    if found and not resume and not overwrite:
+        _fail(f"{output} already holds a training run ({', '.join(found)}): pass --resume to continue it or "
+              "--overwrite to start again")
+    if overwrite:
+        import shutil
+
+        for name in found:
+            path = output / name
+            shutil.rmtree(path) if path.is_dir() else path.unlink()
+
+
+@app.command(epilog=EXIT_CODES)
 def train(
-    dataset: str = typer.Option(..., "--dataset", "-d", help="3dmatch, kitti, csv, synthetic-indoor or "
-                                "synthetic-outdoor."),
+    dataset: str = typer.Option(..., "--dataset", "-d", help="3dmatch, kitti, csv (a pairs CSV with transforms), "
+                                "synthetic-indoor or synthetic-outdoor (generated rooms / streets, no download)."),
     root: Path = typer.Option(..., "--root", help="Dataset root (3dmatch: with data/ and metadata/; kitti: with "
                               "downsampled/), the pairs CSV, or the synthetic cache folder."),
     output: Path = typer.Option(..., "--output", "-o", help="Run folder: checkpoints, history.jsonl, TensorBoard."),
@@ -345,20 +708,33 @@ def train(
     max_steps: Optional[int] = typer.Option(None, help="Stop (with a checkpoint) after N steps."),
     num_pairs: int = typer.Option(2000, help="synthetic-*: number of training pairs."),
     resume: bool = typer.Option(False, "--resume", help="Continue exactly from the last checkpoint."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Start again in a folder that holds a run (its "
+                                   "history and checkpoints are deleted)."),
     deterministic: bool = typer.Option(False, "--deterministic", help="Deterministic algorithms (bitwise resume)."),
     seed: Optional[int] = typer.Option(None, help="Seed (default: the preset's)."),
     device: Optional[str] = DeviceOpt,
 ) -> None:
     """Train a model (Adam, StepLR, the paper's losses), resumable; several GPUs/processes with torchrun.
 
-    Example: hybridpoint train -d 3dmatch --root data/3DMatch -o runs/3dmatch --val-metadata val
+    An existing run folder is never overwritten silently: --resume continues it, --overwrite starts again.
+
+    Examples:
+
+      hybridpoint train -d synthetic-indoor --root cache/indoor -o runs/indoor   (synthetic rooms, no download)
+
+      hybridpoint train -d synthetic-outdoor --root cache/outdoor -o runs/outdoor   (synthetic streets)
+
+      hybridpoint train -d 3dmatch --root data/3DMatch -o runs/3dmatch --val-metadata val
+
     Several GPUs: torchrun --nproc_per_node 2 -m hybridpoint.training.distributed --dataset 3dmatch --root ... --out ...
     """
-    from .training.distributed import DATASETS
+    if dataset not in TRAIN_DATASETS:
+        _fail(f"unknown dataset '{dataset}' (choose from: {', '.join(TRAIN_DATASETS)})")
+    _check_run_folder(output, resume, overwrite)
+    _check_device(device)
     from .training.distributed import main as train_main
+    from .training.trainer import read_history
 
-    if dataset not in DATASETS:
-        _fail(f"unknown dataset '{dataset}' (choose from: {', '.join(DATASETS)})")
     argv = ["--dataset", dataset, "--root", str(root), "--out", str(output), "--train-metadata", train_metadata,
             "--workers", str(workers), "--num-pairs", str(num_pairs)]
     for flag, value in (("--config", config), ("--val-metadata", val_metadata), ("--epochs", epochs),
@@ -369,9 +745,14 @@ def train(
             argv += [flag, str(value)]
     argv += ["--resume"] * resume + ["--deterministic"] * deterministic
     train_main(argv)
+    steps = read_history(output, "train")
+    losses = [r["loss"] for r in steps if r.get("loss") is not None]
+    last = f"last loss {losses[-1]:.4f}" if losses else "no finite loss"
+    step = steps[-1].get("step", len(steps)) if steps else 0
+    typer.echo(f"trained to step {step}, {last}; checkpoint {output / 'last'}", err=True)
 
 
-@app.command()
+@app.command(epilog=EXIT_CODES)
 def info(as_json: bool = typer.Option(False, "--json", help="Print JSON.")) -> None:
     """Version, device, shipped models and presets."""
     import torch
@@ -406,6 +787,7 @@ def main(argv: list[str] | None = None) -> None:
     except HybridPointError as exc:
         typer.echo(f"hybridpoint: error: {exc}", err=True)
         sys.exit(2)
+
 
 if __name__ == "__main__":
     main()

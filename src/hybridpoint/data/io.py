@@ -548,7 +548,8 @@ def write_transform(path: PathLike, T: Any, extra: dict[str, Any] | None = None)
     """Atomically write a (4, 4) rigid transform mapping src into ref.
 
     Args:
-        path: ``.txt`` (4 rows of ``%.10f``), ``.npy`` or ``.json`` (``{"transform", "convention", **extra}``).
+        path: ``.txt`` (a ``# T_ref_src: maps src into ref ...`` comment line, then 4 rows of ``%.10f``;
+            ``np.loadtxt`` reads it), ``.npy`` or ``.json`` (``{"transform", "convention", **extra}``).
         T: (4, 4) array-like; must pass the same checks as :func:`read_transform`.
         extra: JSON-serialisable fields added to the ``.json`` document (NumPy values are converted).
     """
@@ -572,7 +573,7 @@ def write_transform(path: PathLike, T: Any, extra: dict[str, Any] | None = None)
                 if ext == ".npy":
                     np.save(f, T)
                 else:
-                    np.savetxt(f, T, fmt="%.10f")
+                    np.savetxt(f, T, fmt="%.10f", header=f"T_ref_src: {TRANSFORM_CONVENTION}")
     except HybridPointError:
         raise
     except Exception as exc:

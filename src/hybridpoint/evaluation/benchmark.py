@@ -445,7 +445,7 @@ def evaluate_benchmark(model: torch.nn.Module, benchmark: str, data_root: str | 
 
     rank, world = _world()
     mine = pairs[rank::world]
-    bar = tqdm(mine, desc=benchmark, unit="pair", file=sys.stderr, disable=not progress or rank != 0)
+    bar = tqdm(mine, desc=benchmark, unit="pair", file=sys.stderr, disable=None if progress and rank == 0 else True)
     records = [evaluate_pair(model, pair, kitti, num_correspondences, ransac, ransac_iterations) for pair in bar]
     records = _gather(records, world)
 

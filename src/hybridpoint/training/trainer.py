@@ -563,7 +563,7 @@ class Trainer:
         from tqdm import tqdm
 
         return tqdm(total=total, initial=self.step_in_epoch, desc=desc, file=sys.stderr, dynamic_ncols=True,
-                    unit="it")
+                    unit="it", disable=None)  # None: only on a terminal
 
 
 def _set_deterministic() -> None:
