@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 
@@ -10,6 +11,7 @@ import numpy as np
 import pytest
 
 from hybridpoint.data.io import write_points
+from tests.conftest import REPO
 from tests.helpers import room_pair, tiny_checkpoint
 
 COMMANDS = ["register", "register-many", "evaluate", "evaluate-logs", "train", "visualize", "inspect", "info"]
@@ -60,6 +62,16 @@ def test_help_of_every_command(command):
     proc = run(command, "--help", check_code=0)
     assert "Usage" in proc.stdout
     assert command in proc.stdout
+
+
+def test_version_and_help_do_not_import_torch():
+    assert run("--version", check_code=0).stdout.strip().startswith("hybridpoint 0.")
+    code = ("import sys, hybridpoint.cli as c\n"
+            "try:\n    c.main(['--help'])\nexcept SystemExit as e:\n    assert e.code == 0, e.code\n"
+            "assert 'torch' not in sys.modules, 'torch imported'")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert "register-many" in proc.stdout and "Exit codes" in proc.stdout
 
 
 def test_info_json():
@@ -142,21 +154,25 @@ def test_inspect_writes_ply_and_picture(files, tmp_path):
 
 def test_register_many_resumes(files, tmp_path):
     csv = tmp_path / "pairs.csv"
-    csv.write_text(f"ref,src\n{files / 'ref.ply'},{files / 'src.ply'}\n{files / 'ref.ply'},{files / 'missing.ply'}\n")
+    csv.write_text(f"ref,src\n{files / 'ref.ply'},{files / 'src.ply'}\n{files / 'ref.ply'},{tmp_path / 'late.ply'}\n")
     out = tmp_path / "res.jsonl"
-    proc = run("register-many", csv, "-o", out, "--weights", files / "tiny.safetensors", check_code=0)
+    proc = run("register-many", csv, "-o", out, "--weights", files / "tiny.safetensors", check_code=3)
     lines = out.read_text().splitlines()
     assert len(lines) == 2 and "error" in json.loads(lines[1])
     assert "1 errors" in proc.stderr
-    proc = run("register-many", csv, "-o", out, "--weights", files / "tiny.safetensors", "--log", tmp_path / "all.log",
-               check_code=0)
-    assert len(out.read_text().splitlines()) == 2  # nothing redone
-    assert "2 already done" in proc.stderr
+    assert "\r" not in proc.stderr and "pairs:" not in proc.stderr  # no progress bar when stderr is not a terminal
+    (tmp_path / "late.ply").write_bytes((files / "src.ply").read_bytes())  # the user fixes the missing file
+    proc = run("register-many", csv, "-o", out, "--weights", files / "tiny.safetensors", "--log", tmp_path / "all.log")
+    assert proc.returncode in (0, 1), proc.stderr  # random weights may fail their checks (1), never error (3)
+    lines = out.read_text().splitlines()
+    assert len(lines) == 2 and all("error" not in json.loads(line) for line in lines)  # retried, not duplicated
+    assert "1 retried, 1 already done" in proc.stderr
     from hybridpoint.evaluation.logs import read_log
 
-    (entry,) = read_log(tmp_path / "all.log")  # the failed pair has no transform
-    assert (entry.i, entry.j, entry.n) == (0, 1, 3)
-    np.testing.assert_allclose(entry.transform, json.loads(lines[0])["transform"], atol=1e-7)
+    first, second = read_log(tmp_path / "all.log")  # ids renumbered (no cloud_bin_N names): ref 0, src 1, late 2
+    assert (first.i, first.j, first.n, second.i, second.j) == (0, 1, 3, 0, 2)
+    assert "renumbered" in proc.stderr
+    np.testing.assert_allclose(first.transform, json.loads(lines[0])["transform"], atol=1e-7)
 
 
 def test_visualize_with_transform(files, tmp_path):
@@ -167,3 +183,84 @@ def test_visualize_with_transform(files, tmp_path):
 
 def test_visualize_needs_an_output(files):
     assert_one_line_error(run("visualize", files / "src.ply", files / "ref.ply", "-t", files / "T.txt"), "nothing to do")
+
+
+@pytest.mark.parametrize("option,value,needle", [
+    ("-o", "nodir/T.txt", "does not exist"),
+    ("-o", "T.xyz", ".txt, .npy, .json, .log"),
+    ("-o", ".", "is a directory"),
+    ("--picture", "nodir/p.png", "does not exist"),
+    ("--picture", "p.jpg", ".png"),
+    ("--device", "cuda:7", "cuda:7"),
+    ("--device", "tpu", "device"),
+])
+def test_register_checks_outputs_before_the_work(files, tmp_path, option, value, needle):
+    import torch
+
+    if value == "cuda:7" and torch.cuda.device_count() > 7:
+        pytest.skip("this machine has a cuda:7")
+    proc = subprocess.run([sys.executable, "-m", "hybridpoint.cli", "register", files / "src.ply", files / "ref.ply",
+                           "--weights", files / "tiny.safetensors", option, value], capture_output=True, text=True,
+                          timeout=300, cwd=tmp_path)
+    assert_one_line_error(proc, needle)
+    assert "correspondences" not in proc.stderr  # refused before registering
+    assert sorted(p.name for p in tmp_path.iterdir()) == []  # no folder made, no file written
+
+
+def test_visualize_html_needs_plotly_before_the_work(files, tmp_path):
+    fake = tmp_path / "fake" / "plotly"
+    fake.mkdir(parents=True)
+    (fake / "__init__.py").write_text("raise ImportError('No module named plotly')\n")
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(fake.parent), os.environ.get("PYTHONPATH", "")])}
+    proc = subprocess.run([sys.executable, "-m", "hybridpoint.cli", "visualize", files / "src.ply", files / "ref.ply",
+                           "--weights", files / "tiny.safetensors", "--html", tmp_path / "v.html"],
+                          capture_output=True, text=True, timeout=300, env=env)
+    assert_one_line_error(proc, "plotly")
+    assert not (tmp_path / "v.html").exists()
+    assert_one_line_error(run("visualize", files / "src.ply", files / "ref.ply", "-t", files / "T.txt", "-o",
+                              tmp_path / "a.jpg"), ".png")
+
+
+def test_inspect_chooses_the_model_like_register(files, tmp_path):
+    indoor = json.loads(run("inspect", files / "ref.ply", "--json", check_code=0).stdout)
+    street = REPO / "samples" / "street_ref.ply"  # a LiDAR scan: register picks the outdoor model
+    auto = json.loads(run("inspect", street, "--json", check_code=0).stdout)
+    for args in (("--model", "outdoor"), ("--config", "outdoor"), ("--config", "kitti")):
+        named = json.loads(run("inspect", street, *args, "--json", check_code=0).stdout)
+        assert named["voxel_size"] >= 0.1, args
+    assert indoor["voxel_size"] < 0.1 <= auto["voxel_size"]
+    assert_one_line_error(run("inspect", street, "--model", "attic"), "unknown model")
+    assert_one_line_error(run("inspect", street, "-o", tmp_path / "nodes.foo"), ".ply")
+
+
+@pytest.fixture(scope="module")
+def train_files(files, tmp_path_factory):
+    from tests.helpers import tiny_config
+
+    d = tmp_path_factory.mktemp("train")
+    (d / "tiny.json").write_text(tiny_config().to_json())
+    (d / "pairs.csv").write_text(f"ref,src,transform\n{files / 'ref.ply'},{files / 'src.ply'},{files / 'T.txt'}\n")
+    return d
+
+
+def _old_run(folder):
+    (folder / "last").mkdir(parents=True)
+    (folder / "history.jsonl").write_text("".join(json.dumps({"type": "train", "step": i}) + "\n" for i in range(11)))
+
+
+def test_train_refuses_to_clobber_a_run(train_files, tmp_path):
+    run_dir = tmp_path / "run"
+    _old_run(run_dir)
+    base = ("train", "-d", "csv", "--root", train_files / "pairs.csv", "-c", train_files / "tiny.json", "-o", run_dir,
+            "--workers", "0", "--max-steps", "1")
+    assert_one_line_error(run(*base), "--resume", "--overwrite")
+    assert len((run_dir / "history.jsonl").read_text().splitlines()) == 11  # untouched
+    assert_one_line_error(run(*base, "--resume", "--overwrite"), "exclude")
+    assert_one_line_error(run(*base[:-6], "-o", tmp_path / "fresh", "--resume"), "no checkpoint to resume")
+    proc = run(*base, "--overwrite", check_code=0)
+    history = [json.loads(line) for line in (run_dir / "history.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in history if r["type"] == "train"] == [1]
+    summary = proc.stderr.strip().splitlines()[-1]
+    assert summary.startswith("trained to step 1, last loss ") and str(run_dir / "last") in summary
+    assert "\r" not in proc.stderr
+    assert (run_dir / "last" / "model.safetensors").is_file()
