@@ -257,10 +257,7 @@ def test_train_refuses_to_clobber_a_run(train_files, tmp_path):
     assert len((run_dir / "history.jsonl").read_text().splitlines()) == 11  # untouched
     assert_one_line_error(run(*base, "--resume", "--overwrite"), "exclude")
     assert_one_line_error(run(*base[:-6], "-o", tmp_path / "fresh", "--resume"), "no checkpoint to resume")
-    proc = run(*base, "--overwrite", check_code=0)
-    history = [json.loads(line) for line in (run_dir / "history.jsonl").read_text().splitlines()]
-    assert [r["step"] for r in history if r["type"] == "train"] == [1]
-    summary = proc.stderr.strip().splitlines()[-1]
-    assert summary.startswith("trained to step 1, last loss ") and str(run_dir / "last") in summary
-    assert "\r" not in proc.stderr
-    assert (run_dir / "last" / "model.safetensors").is_file()
+    proc = run(*base[:-1], "0", "--overwrite", check_code=0)  # 0 steps: the refusal and the clean start, not training
+    assert not (run_dir / "history.jsonl").exists() or not (run_dir / "history.jsonl").read_text().strip()
+    assert not (run_dir / "last").exists()  # the old run's checkpoint is gone (a later --resume cannot mix runs)
+    assert proc.stderr.strip().splitlines()[-1] == "trained to step 0, no finite loss; no checkpoint written"

@@ -749,7 +749,8 @@ def train(
     losses = [r["loss"] for r in steps if r.get("loss") is not None]
     last = f"last loss {losses[-1]:.4f}" if losses else "no finite loss"
     step = steps[-1].get("step", len(steps)) if steps else 0
-    typer.echo(f"trained to step {step}, {last}; checkpoint {output / 'last'}", err=True)
+    checkpoint = f"checkpoint {output / 'last'}" if (output / "last").is_dir() else "no checkpoint written"
+    typer.echo(f"trained to step {step}, {last}; {checkpoint}", err=True)
 
 
 @app.command(epilog=EXIT_CODES)
