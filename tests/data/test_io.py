@@ -490,7 +490,9 @@ def test_transform_round_trip(tmp_path, ext):
 def test_transform_text_and_json_layout(tmp_path):
     T = rigid(2)
     write_transform(tmp_path / "T.txt", T)
-    rows = (tmp_path / "T.txt").read_text().splitlines()
+    header, *rows = (tmp_path / "T.txt").read_text().splitlines()
+    assert header == "# T_ref_src: maps src into ref (ref = R @ src + t)"  # the direction, a comment np.loadtxt skips
+    np.testing.assert_allclose(np.loadtxt(tmp_path / "T.txt"), T, rtol=0, atol=5e-11)
     assert len(rows) == 4 and all(len(r.split()) == 4 for r in rows) and rows[3].split() == [
         "0.0000000000", "0.0000000000", "0.0000000000", "1.0000000000"]
     write_transform(tmp_path / "T.json", T, extra={"rmse": np.float32(0.25), "pair": [1, 2],
