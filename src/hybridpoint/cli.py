@@ -718,13 +718,10 @@ def train(
 
     An existing run folder is never overwritten silently: --resume continues it, --overwrite starts again.
 
-    Examples:
+    Synthetic rooms / streets (generated, no download): hybridpoint train -d synthetic-indoor --root cache/indoor
+    -o runs/indoor (or -d synthetic-outdoor).
 
-      hybridpoint train -d synthetic-indoor --root cache/indoor -o runs/indoor   (synthetic rooms, no download)
-
-      hybridpoint train -d synthetic-outdoor --root cache/outdoor -o runs/outdoor   (synthetic streets)
-
-      hybridpoint train -d 3dmatch --root data/3DMatch -o runs/3dmatch --val-metadata val
+    Example: hybridpoint train -d 3dmatch --root data/3DMatch -o runs/3dmatch --val-metadata val
 
     Several GPUs: torchrun --nproc_per_node 2 -m hybridpoint.training.distributed --dataset 3dmatch --root ... --out ...
     """
