@@ -396,7 +396,7 @@ def register_many(
         counts = _run_pairs(rows, results, done, weights, config, model, device, scale)
         if log is not None:
             _write_pairs_log(log, results.records)
-    states = [_state(results, row) for row in rows]
+    states = _states(results, rows)
     typer.echo(f"{counts['ok']} registered, {counts['failed']} failed, {counts['errors']} errors, {retried} retried, "
                f"{counts['skipped']} already done (skipped); results in {output}", err=True)
     if "error" in states:
@@ -435,14 +435,13 @@ def _run_pairs(rows: list[dict], results: Results, done: set, weights, config, m
     return counts
 
 
-def _state(results: Results, row: dict) -> str:
-    """'ok', 'failed' or 'error' for a pair of this run, from its (last) record."""
-    keys = set(Results.keys(row["ref"], row["src"]))
-    state = "error"
+def _states(results: Results, rows: list[dict]) -> set[str]:
+    """The states ('ok', 'failed', 'error') of this run's pairs, from their last records."""
+    by_key: dict[tuple, str] = {}
     for rec in results.records:
-        if keys & set(Results.keys(rec["ref"], rec["src"])):
-            state = "error" if "error" in rec else ("ok" if rec.get("success", True) else "failed")
-    return state
+        state = "error" if "error" in rec else ("ok" if rec.get("success", True) else "failed")
+        by_key.update(dict.fromkeys(Results.keys(rec["ref"], rec["src"]), state))
+    return {next((by_key[k] for k in Results.keys(row["ref"], row["src"]) if k in by_key), "error") for row in rows}
 
 
 _FRAGMENT_ID = re.compile(r"cloud_bin_(\d+)$")
