@@ -544,7 +544,7 @@ def visualize(
         show_window(ref_pts, src_pts, T)
 
 
-def _inspect_config(weights: Optional[Path], config: Optional[str], model_name: Optional[str], cloud: Path,
+def _inspect_config(weights: Optional[Path], config: Optional[str], model_name: Optional[str], cloud: Any,
                     scale: float):
     """The config of the model ``register`` would use on this cloud: ``--weights``' own, ``--model`` / a shipped
     name, a preset or config.json, else the shipped model chosen from the cloud's extent."""
@@ -600,8 +600,11 @@ def inspect(
     from .api import prepare_cloud
     from .data.hybrid import cloud_nodes
 
-    cfg = _inspect_config(weights, config, model, cloud, scale)
-    pts, offset = prepare_cloud(cloud, str(cloud), cfg, "auto", scale)
+    from .data.io import as_points
+
+    raw = as_points(cloud, str(cloud))  # read once
+    cfg = _inspect_config(weights, config, model, raw, scale)
+    pts, offset = prepare_cloud(raw, str(cloud), cfg, "auto", scale)
     nodes, num_salient, num_grid = cloud_nodes(pts, cfg)
     nodes64 = nodes.astype(np.float64) + offset
     if output is not None:
