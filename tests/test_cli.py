@@ -19,7 +19,7 @@ COMMANDS = ["register", "register-many", "evaluate", "evaluate-logs", "train", "
 
 def run(*args, check_code=None):
     proc = subprocess.run([sys.executable, "-m", "hybridpoint.cli", *map(str, args)], capture_output=True, text=True,
-                          timeout=300)
+                          timeout=900)  # one tiny registration took 3 min on a loaded 2-core machine
     if check_code is not None:
         assert proc.returncode == check_code, (proc.returncode, proc.stdout, proc.stderr)
     return proc
