@@ -51,6 +51,9 @@ ModelOpt = typer.Option(None, "--model", "-m", help="Shipped model: indoor or ou
                         "clouds' extent, outdoor for 30-1000 m scenes).")
 DeviceOpt = typer.Option(None, "--device", help="cpu, cuda, cuda:1 ... (default: CUDA when available).")
 ScaleOpt = typer.Option(1.0, "--scale", help="Multiply coordinates by this first (0.001 for millimetres).")
+RotationSearchOpt = typer.Option(
+    "auto", "--rotation-search", help="auto: when the first pass is not confident, also try the source turned "
+    "(any rotation indoors, yaw steps outdoors) and keep the most confident; on: always; off: one pass (the paper).")
 
 TRANSFORM_OUTPUTS = (".txt", ".npy", ".json", ".log")
 
@@ -147,6 +150,7 @@ def register(
     picture: Optional[Path] = typer.Option(None, "--picture", help="Write a before/after .png (the folder must "
                                            "exist)."),
     estimator: str = typer.Option("lgr", help="lgr (default) or ransac over the same correspondences."),
+    rotation_search: str = RotationSearchOpt,
     as_json: bool = typer.Option(False, "--json", help="Print a JSON result instead of the matrix."),
 ) -> None:
     """Register SRC onto REF and print the transform that maps SRC into REF.
@@ -159,7 +163,8 @@ def register(
     from .api import register as run_register
 
     net = _model(weights, config, model, device)
-    result = run_register(src, ref, net, scale=scale, estimator=estimator, device=device)
+    result = run_register(src, ref, net, scale=scale, estimator=estimator, device=device,
+                          rotation_search=rotation_search)
     if output is not None:
         _write_transform(output, result)
     if picture is not None:
@@ -169,8 +174,9 @@ def register(
     else:
         for row in result.transform:
             typer.echo(" ".join(f"{v: .8f}" for v in row))
-        typer.echo(f"{len(result.corr_scores)} correspondences, fitness {result.fitness:.3f}, "
-                   f"{result.timings.get('total', 0):.2f} s", err=True)
+        searched = f", {result.num_hypotheses} orientations tried" if result.num_hypotheses > 1 else ""
+        typer.echo(f"{len(result.corr_scores)} correspondences, fitness {result.fitness:.3f}, confidence "
+                   f"{result.confidence:.2f}{searched}, {result.timings.get('total', 0):.2f} s", err=True)
     if not result.success:
         typer.echo(f"hybridpoint: registration failed: {result.message}", err=True)
         raise typer.Exit(1)
@@ -374,6 +380,7 @@ def register_many(
     model: Optional[str] = ModelOpt,
     device: Optional[str] = DeviceOpt,
     scale: float = ScaleOpt,
+    rotation_search: str = RotationSearchOpt,
 ) -> None:
     """Register many pairs with one model, one JSON line per pair; rerun to resume after an interruption.
 
@@ -425,7 +432,8 @@ def _run_pairs(rows: list[dict], results: Results, done: set, weights, config, m
     net = _model(weights, config, model, device)
     for row in tqdm(todo, desc="pairs", unit="pair", file=sys.stderr, disable=None):
         try:
-            result = run_register(row["src"], row["ref"], net, scale=scale, device=device)
+            result = run_register(row["src"], row["ref"], net, scale=scale, device=device,
+                                  rotation_search=rotation_search)
             rec = {"ref": row["ref"], "src": row["src"], **result.to_dict()}
             counts["ok" if result.success else "failed"] += 1
         except HybridPointError as exc:
