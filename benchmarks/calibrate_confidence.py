@@ -26,7 +26,7 @@ from hybridpoint.registration.metrics import isotropic_transform_error, rmse_src
 from hybridpoint.registration.rotation_search import rotation_about
 from hybridpoint.training.shipped import held_out_pairs
 
-FEATURES = ("inlier_ratio", "log_inliers", "overlap", "constraint")
+FEATURES = ("inlier_ratio", "log_inliers", "log_cells", "overlap", "constraint")
 
 
 def correct(kind: str, src: np.ndarray, T_gt: np.ndarray, T: np.ndarray) -> bool:
@@ -90,7 +90,8 @@ def collect(args: argparse.Namespace) -> None:
 
 
 def design(rows: list[dict]) -> np.ndarray:
-    return np.array([[r["inlier_ratio"], np.log1p(r["num_inliers"]), r["overlap"], r["constraint"]] for r in rows])
+    return np.array([[r["inlier_ratio"], np.log1p(r["num_inliers"]), np.log1p(r["inlier_cells"]), r["overlap"],
+                      r["constraint"]] for r in rows])
 
 
 def fit(args: argparse.Namespace) -> None:

@@ -122,8 +122,8 @@ class Assessor:
 def confidence_from_features(f: dict[str, float], calibration: dict | None = None) -> float:
     """The logistic confidence in [0, 1]."""
     cal = calibration or CALIBRATION
-    x = {"inlier_ratio": f["inlier_ratio"], "log_inliers": np.log1p(f["num_inliers"]), "overlap": f["overlap"],
-         "constraint": f["constraint"]}
+    x = {"inlier_ratio": f["inlier_ratio"], "log_inliers": np.log1p(f["num_inliers"]),
+         "log_cells": np.log1p(f.get("inlier_cells", 0.0)), "overlap": f["overlap"], "constraint": f["constraint"]}
     z = cal["bias"] + sum(w * x[k] for k, w in cal["weights"].items())
     return float(1.0 / (1.0 + np.exp(-z)))
 
