@@ -23,8 +23,7 @@ from .data.io import as_points
 from .errors import ConfigError, PointCloudError
 from .model.checkpoint import load_checkpoint
 from .model.hybridpoint import HybridPoint
-from .registration.procrustes import apply_transform as _apply
-from .registration.procrustes import inverse_transform
+from .geometry import apply_transform, inverse_transform
 
 # Coordinates beyond this (in metres) lose float32 precision; such clouds are shifted before the model.
 _CENTER_BEYOND = 1e3
@@ -92,14 +91,8 @@ class RegistrationResult:
         }
 
 
-def apply_transform(points: np.ndarray, transform: np.ndarray) -> np.ndarray:
-    """(N, 3) points mapped by a (4, 4) transform, in float64."""
-    return _apply(np.asarray(points, dtype=np.float64), np.asarray(transform, dtype=np.float64))
-
-
-def invert_transform(transform: np.ndarray) -> np.ndarray:
-    """Inverse of a rigid (4, 4) transform, in float64."""
-    return inverse_transform(np.asarray(transform, dtype=np.float64))
+# The public names (``hybridpoint.apply_transform`` / ``hybridpoint.invert_transform``) of the geometry ops.
+invert_transform = inverse_transform
 
 
 def default_device() -> torch.device:

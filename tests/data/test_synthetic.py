@@ -25,14 +25,9 @@ from hybridpoint.data.synthetic import (
 )
 from hybridpoint.data.synthetic.indoor import visible_from
 from hybridpoint.data.synthetic.outdoor import render_scan
-from hybridpoint.data.synthetic.scenes import (
-    apply_transform,
-    grid_barycentre,
-    grid_first,
-    relative_transform,
-    tile_order,
-)
+from hybridpoint.data.synthetic.scenes import grid_barycentre, grid_first, tile_order
 from hybridpoint.errors import ConfigError
+from hybridpoint.geometry import apply_transform, relative_transform
 
 # Small indoor settings: 80x60 rays per frame, 10 frames, no count window (counts are checked at defaults).
 SMALL = dict(num_frames=10, point_range=None)

@@ -19,7 +19,6 @@ from hybridpoint.errors import PointCloudError
 from hybridpoint.model.patches import (
     gather_patch_points,
     get_node_correspondences,
-    pairwise_distance,
     point_to_node_partition,
 )
 from tests.conftest import Case
@@ -151,13 +150,6 @@ def test_partition_rejects_bad_shapes() -> None:
         point_to_node_partition(torch.zeros(5, 2), torch.zeros(2, 3), 4)
     with pytest.raises(PointCloudError, match="nodes is empty"):
         point_to_node_partition(torch.zeros(5, 3), torch.zeros(0, 3), 4)
-
-
-def test_pairwise_distance_formula() -> None:
-    x, y = torch.tensor([[0.0, 0, 0], [1, 2, 2]]), torch.tensor([[1.0, 0, 0], [1, 2, 2]])
-    np.testing.assert_allclose(pairwise_distance(x, y).numpy(), [[1, 9], [8, 0]], atol=1e-6)
-    u = torch.nn.functional.normalize(torch.randn(4, 8, generator=torch.Generator().manual_seed(0)), dim=1)
-    np.testing.assert_allclose(pairwise_distance(u, u, normalized=True).diag().numpy(), 0, atol=1e-6)
 
 
 def test_node_correspondences_hand_example() -> None:

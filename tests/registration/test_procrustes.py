@@ -1,4 +1,4 @@
-"""Weighted Procrustes against the reference's ``units.npz`` group (d), plus transform helpers."""
+"""Weighted Procrustes against the reference's ``units.npz`` group (d)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from hybridpoint.registration.procrustes import apply_transform, inverse_transform, weighted_procrustes
+from hybridpoint.registration.procrustes import weighted_procrustes
 from tests.conftest import Case
 
 UNIT_CASES = ["hybridpoint_3dmatch", "hybridpoint_kitti_small"]
@@ -82,23 +82,3 @@ def test_cuda_returns_on_device(units):
     assert T.is_cuda
     # R and t are formed on the GPU (as in the reference): float32 round-off only.
     torch.testing.assert_close(T.cpu(), units["procrustes_transform_batched"], atol=ATOL, rtol=0)
-
-
-@pytest.mark.parametrize("lib", ["numpy", "torch"])
-def test_apply_and_inverse_transform(lib):
-    rng = np.random.default_rng(0)
-    T = np.tile(np.eye(4), (2, 1, 1))
-    T[:, :3, :3] = Rotation.random(2, random_state=1).as_matrix()
-    T[:, :3, 3] = rng.normal(size=(2, 3))
-    points = rng.normal(size=(2, 7, 3))
-    expected = np.einsum("bij,bnj->bni", T[:, :3, :3], points) + T[:, None, :3, 3]
-    if lib == "torch":
-        T, points = torch.from_numpy(T), torch.from_numpy(points)
-    moved = apply_transform(points, T)
-    np.testing.assert_allclose(np.asarray(moved), expected, atol=1e-12)
-    back = apply_transform(moved, inverse_transform(T))
-    np.testing.assert_allclose(np.asarray(back), np.asarray(points), atol=1e-12)
-    np.testing.assert_allclose(np.asarray(inverse_transform(T) @ T), np.tile(np.eye(4), (2, 1, 1)), atol=1e-12)
-    # one (4, 4) transform broadcasts over a batch of point sets
-    broadcast, single = apply_transform(points, T[0])[1], apply_transform(points[1], T[0])
-    np.testing.assert_allclose(np.asarray(broadcast), np.asarray(single))

@@ -33,6 +33,7 @@ from torch.utils.data import Dataset
 
 from ..config import Config, TrainConfig, get_config
 from ..errors import FileFormatError, HybridPointError, PointCloudError
+from ..geometry import make_pose
 from .io import atomic_write, read_points, read_transform, validate_points
 
 log = logging.getLogger("hybridpoint.data")
@@ -65,12 +66,6 @@ class SkippedSample:
 def sample_rng(seed: int, epoch: int, index: int) -> np.random.Generator:
     """The augmentation generator of one sample: a function of ``(seed, epoch, index)`` only."""
     return np.random.default_rng([int(seed) & 0xFFFFFFFF, int(epoch), int(index)])
-
-
-def _rigid(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = rotation, translation
-    return T
 
 
 def random_rotation(rng: np.random.Generator, rotation_factor: float = 1.0) -> np.ndarray:
@@ -124,7 +119,7 @@ def _rotate_one_cloud(ref: np.ndarray, src: np.ndarray, R: np.ndarray, t: np.nda
     return ref, src, R, t
 
 
-def augment_rigid(ref: np.ndarray, src: np.ndarray, transform: np.ndarray, rng: np.random.Generator,
+def augmentmake_pose(ref: np.ndarray, src: np.ndarray, transform: np.ndarray, rng: np.random.Generator,
                   cfg: TrainConfig, epoch: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """GeoTransformer 3DMatch ``_augment_point_cloud``: rotate ONE cloud (ref or src, probability 0.5 each) by
     a random Euler rotation, then add uniform noise ``(rand - 0.5) * augmentation_noise`` to both.
@@ -135,7 +130,7 @@ def augment_rigid(ref: np.ndarray, src: np.ndarray, transform: np.ndarray, rng: 
     ref, src, R, t = _rotate_one_cloud(ref, src, R, t, rng, cfg, epoch)
     ref = ref + (rng.random(ref.shape) - 0.5) * cfg.augmentation_noise
     src = src + (rng.random(src.shape) - 0.5) * cfg.augmentation_noise
-    return ref, src, _rigid(R, t)
+    return ref, src, make_pose(R, t)
 
 
 def augment_kitti(ref: np.ndarray, src: np.ndarray, transform: np.ndarray, rng: np.random.Generator,
@@ -155,7 +150,7 @@ def augment_kitti(ref: np.ndarray, src: np.ndarray, transform: np.ndarray, rng: 
     src_shift = rng.uniform(-cfg.augmentation_shift, cfg.augmentation_shift, 3)
     ref, src = ref + ref_shift, src + src_shift
     t = t - R @ src_shift + ref_shift
-    return ref, src, _rigid(R, t)
+    return ref, src, make_pose(R, t)
 
 
 # ------------------------------------------------------------------------------------------------ datasets
@@ -297,10 +292,10 @@ class ThreeDMatchDataset(PairDataset):
         e = self.entries[index]
         ref_path, src_path = self.data_root / e["pcd0"], self.data_root / e["pcd1"]
         ref, src = self._points(ref_path, rng), self._points(src_path, rng)
-        T = _checked_transform(self.metadata_path, index, _rigid(np.asarray(e["rotation"], dtype=np.float64),
+        T = _checked_transform(self.metadata_path, index, make_pose(np.asarray(e["rotation"], dtype=np.float64),
                                                                 np.asarray(e["translation"], dtype=np.float64)))
         if self.augment:
-            ref, src, T = augment_rigid(ref, src, T, rng, self.config.train, self.epoch)
+            ref, src, T = augmentmake_pose(ref, src, T, rng, self.config.train, self.epoch)
         meta = {"dataset": "3dmatch", "split": self.split, "index": index, "ref_path": str(ref_path),
                 "src_path": str(src_path), "scene_name": e.get("scene_name"), "frag_id0": e.get("frag_id0"),
                 "frag_id1": e.get("frag_id1"), "overlap": float(e["overlap"]) if "overlap" in e else None}
@@ -404,7 +399,7 @@ class PairsCSVDataset(PairDataset):
         if self.augment:
             if T is None:
                 raise FileFormatError(f"{self.csv_path}: row {index + 1} has no transform; training needs one")
-            ref, src, T = augment_rigid(ref, src, T, rng, self.config.train, self.epoch)
+            ref, src, T = augmentmake_pose(ref, src, T, rng, self.config.train, self.epoch)
         meta = {"dataset": "csv", "index": index, "ref_path": str(ref_path), "src_path": str(src_path)}
         return self._sample(ref, src, T, meta)
 

@@ -19,6 +19,7 @@ from scipy.spatial import cKDTree
 
 from ..config import SamplerConfig
 from ..errors import ConfigError, PointCloudError
+from ..geometry import pairwise_sq_distance
 
 _NODE_MODES = ("hybrid", "superpoint", "salient", "nonsalient")
 
@@ -170,11 +171,9 @@ def nearest_salient_distance(grid_points: np.ndarray, salient: np.ndarray) -> np
     grid_points, salient = _as_points(grid_points, "grid points"), _as_points(salient, "salient points")
     if len(salient) == 0 or len(grid_points) == 0:
         return np.full(len(grid_points), np.inf, dtype=np.float32)
-    x2, y2 = (grid_points**2).sum(-1), (salient**2).sum(-1)
     step = max(1, _DIST_CHUNK // len(salient))  # bounds the (rows, K) block in memory
     nearest_sq = np.concatenate([
-        np.maximum(x2[i : i + step, None] - 2 * (grid_points[i : i + step] @ salient.T) + y2, 0).min(axis=1)
-        for i in range(0, len(grid_points), step)
+        pairwise_sq_distance(grid_points[i : i + step], salient).min(axis=1) for i in range(0, len(grid_points), step)
     ])
     return torch.sqrt(torch.from_numpy(nearest_sq)).numpy()
 

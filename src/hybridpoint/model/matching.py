@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 import torch
 
 from ..config import CoarseMatchingConfig
-from .transformer import pairwise_sq_distance
+from ..geometry import pairwise_sq_distance
 
 
 def superpoint_matching(ref_feats: torch.Tensor, src_feats: torch.Tensor, ref_masks: torch.Tensor,

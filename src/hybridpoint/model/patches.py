@@ -10,35 +10,12 @@ from __future__ import annotations
 import torch
 
 from ..errors import PointCloudError
+from ..geometry import apply_transform, pairwise_sq_distance
 from .ops import gather_rows
 
 # Above this many (nodes x points) distance entries, the partition is computed in chunks (about 200 MB of
 # float32 per chunk). Small problems take the single-matrix path, which is the reference's computation.
 _CHUNK_ELEMENTS = 50_000_000
-
-
-def pairwise_distance(x: torch.Tensor, y: torch.Tensor, normalized: bool = False) -> torch.Tensor:
-    """Squared distances ``(*, N, M)`` between ``x (*, N, C)`` and ``y (*, M, C)``, clamped at 0.
-
-    ``normalized=True`` assumes unit-norm rows and returns ``2 − 2 x·y`` (GeoTransformer's ``pairwise_distance``).
-    """
-    xy = torch.matmul(x, y.transpose(-1, -2))
-    if normalized:
-        sq = 2.0 - 2.0 * xy
-    else:
-        x2 = torch.sum(x**2, dim=-1).unsqueeze(-1)
-        y2 = torch.sum(y**2, dim=-1).unsqueeze(-2)
-        sq = x2 - 2 * xy + y2
-    return sq.clamp(min=0.0)
-
-
-def apply_transform(points: torch.Tensor, transform: torch.Tensor) -> torch.Tensor:
-    """``points (*, 3)`` mapped by a 4×4 ``transform``: ``p @ R^T + t`` on the flattened points, as the reference."""
-    shape = points.shape
-    transform = transform.to(points)  # a float64 / CPU GT transform is allowed
-    flat = points.reshape(-1, 3)
-    out = torch.matmul(flat, transform[:3, :3].transpose(-1, -2)) + transform[:3, 3]
-    return out.reshape(shape)
 
 
 def _check_cloud(name: str, x: torch.Tensor) -> None:
@@ -80,10 +57,10 @@ def point_to_node_partition(
     n, m = points.shape[0], nodes.shape[0]
     device = points.device
 
-    # Pass 1: nearest node per point (reference: pairwise_distance(nodes, points).min(dim=0)).
+    # Pass 1: nearest node per point (reference: pairwise_sq_distance(nodes, points).min(dim=0)).
     step = _chunk(n, m)
     point_to_node = torch.cat(
-        [pairwise_distance(nodes, points[i : i + step]).min(dim=0)[1] for i in range(0, n, step)]
+        [pairwise_sq_distance(nodes, points[i : i + step]).min(dim=0)[1] for i in range(0, n, step)]
     )
     node_masks = torch.zeros(m, dtype=torch.bool, device=device)
     node_masks[point_to_node] = True
@@ -94,7 +71,7 @@ def point_to_node_partition(
     knn = []
     for j in range(0, m, step):
         node_ids = torch.arange(j, min(j + step, m), device=device)
-        sq = pairwise_distance(nodes[j : j + step], points)
+        sq = pairwise_sq_distance(nodes[j : j + step], points)
         sq.masked_fill_(point_to_node.unsqueeze(0) != node_ids.unsqueeze(1), 1e12)
         knn.append(sq.topk(k=k, dim=1, largest=False)[1])
     node_knn_indices = torch.cat(knn)
@@ -159,7 +136,7 @@ def get_node_correspondences(
     # Enclosing-sphere test on node pairs.
     ref_radii = torch.linalg.norm(ref_knn_points - ref_nodes.unsqueeze(1), dim=-1).masked_fill(~ref_knn_masks, 0.0)
     src_radii = torch.linalg.norm(src_knn_points - src_nodes.unsqueeze(1), dim=-1).masked_fill(~src_knn_masks, 0.0)
-    node_dists = torch.sqrt(pairwise_distance(ref_nodes, src_nodes))
+    node_dists = torch.sqrt(pairwise_sq_distance(ref_nodes, src_nodes))
     reach = ref_radii.max(1)[0].unsqueeze(1) + src_radii.max(1)[0].unsqueeze(0)
     intersect = torch.gt(reach + pos_radius - node_dists, 0)
     intersect &= ref_masks.unsqueeze(1) & src_masks.unsqueeze(0)
@@ -181,7 +158,7 @@ def _patch_overlaps(
     pos_radius: float,
 ) -> torch.Tensor:
     """(B,) mean of both sides' fractions of valid patch points with a valid partner closer than ``pos_radius``."""
-    sq = pairwise_distance(ref_points, src_points)  # (B, K, K)
+    sq = pairwise_sq_distance(ref_points, src_points)  # (B, K, K)
     sq.masked_fill_(~(ref_masks.unsqueeze(2) & src_masks.unsqueeze(1)), 1e12)
     close = torch.lt(sq, pos_radius**2)
     ref_overlaps = torch.count_nonzero(close.sum(-1), dim=-1).float() / ref_masks.sum(-1).float()

@@ -16,16 +16,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from ..config import TransformerConfig
-
-
-def pairwise_sq_distance(x: torch.Tensor, y: torch.Tensor, normalized: bool = False) -> torch.Tensor:
-    """Squared distances ``x² - 2xy + y²`` clamped at 0 (the reference's formula). (..., N, C), (..., M, C) -> (..., N, M)."""
-    xy = torch.matmul(x, y.transpose(-1, -2))
-    if normalized:
-        sq = 2.0 - 2.0 * xy
-    else:
-        sq = x.pow(2).sum(-1).unsqueeze(-1) - 2 * xy + y.pow(2).sum(-1).unsqueeze(-2)
-    return sq.clamp(min=0.0)
+from ..geometry import pairwise_sq_distance
 
 
 class SinusoidalPositionalEmbedding(nn.Module):

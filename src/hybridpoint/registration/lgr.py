@@ -12,7 +12,8 @@ from dataclasses import dataclass, field
 import torch
 
 from ..config import FineMatchingConfig
-from .procrustes import apply_transform, weighted_procrustes
+from ..geometry import apply_transform
+from .procrustes import weighted_procrustes
 
 
 @dataclass

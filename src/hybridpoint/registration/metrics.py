@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from scipy.spatial.transform import Rotation
 
-from .procrustes import apply_transform
+from ..geometry import apply_transform
 
 ArrayLike = np.ndarray | torch.Tensor
 

@@ -1,4 +1,4 @@
-"""Weighted Procrustes (Kabsch) and rigid-transform helpers.
+"""Weighted Procrustes (Kabsch); the rigid-transform helpers live in :mod:`hybridpoint.geometry`.
 
 :func:`weighted_procrustes` is GeoTransformer's ``WeightedProcrustes`` (``modules/registration/procrustes.py``)
 operation for operation, so that LGR reproduces the reference transforms (REFERENCE §6, parity ``units.npz``
@@ -7,12 +7,7 @@ group (d)). All transforms are 4x4 and map *src* into the *ref* frame: ``ref ≈
 
 from __future__ import annotations
 
-from typing import TypeVar
-
-import numpy as np
 import torch
-
-Array = TypeVar("Array", np.ndarray, torch.Tensor)
 
 
 def weighted_procrustes(
@@ -68,28 +63,3 @@ def weighted_procrustes(
     transform[:, :3, :3] = R
     transform[:, :3, 3] = t
     return transform.squeeze(0) if squeeze else transform
-
-
-def apply_transform(points: Array, transform: Array) -> Array:
-    """Apply rigid transform(s) to points: ``points @ R^T + t``.
-
-    Args:
-        points: (..., N, 3) array or tensor.
-        transform: (4, 4), or (..., 4, 4) broadcastable against the leading dimensions of ``points``.
-
-    Returns:
-        (..., N, 3), same library and (promoted) dtype as the inputs.
-    """
-    rotation = transform[..., :3, :3]
-    translation = transform[..., None, :3, 3]
-    return points @ rotation.swapaxes(-1, -2) + translation
-
-
-def inverse_transform(transform: Array) -> Array:
-    """Inverse of rigid transform(s) (..., 4, 4): ``[R^T, -R^T t]``, numpy or torch."""
-    rotation = transform[..., :3, :3].swapaxes(-1, -2)
-    translation = -(rotation @ transform[..., :3, 3:])
-    inverse = transform.copy() if isinstance(transform, np.ndarray) else transform.clone()
-    inverse[..., :3, :3] = rotation
-    inverse[..., :3, 3:] = translation
-    return inverse

@@ -15,7 +15,8 @@ import numpy as np
 import torch
 
 from ..errors import ConfigError, PointCloudError, RegistrationError
-from .procrustes import apply_transform, weighted_procrustes
+from ..geometry import apply_transform
+from .procrustes import weighted_procrustes
 
 _CHUNK_ELEMENTS = 2_000_000  # hypotheses x correspondences scored at once (~18 MB of float64 + bool)
 _DEGENERATE_RATIO = 1e-6  # collinear: 2nd singular value < ratio * 1st (k = 3: area < ratio * edge²)

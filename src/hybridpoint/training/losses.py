@@ -12,7 +12,7 @@ import torch
 import torch.nn.functional as F
 
 from ..config import LossConfig
-from ..model.patches import apply_transform, pairwise_distance
+from ..geometry import apply_transform, pairwise_sq_distance
 
 
 def weighted_circle_loss(
@@ -73,7 +73,7 @@ def coarse_matching_loss(
 
     Positives: overlap > ``cfg.positive_overlap`` weighted by sqrt(overlap); negatives: overlap == 0.
     """
-    feat_dists = torch.sqrt(pairwise_distance(ref_feats_c, src_feats_c, normalized=True))
+    feat_dists = torch.sqrt(pairwise_sq_distance(ref_feats_c, src_feats_c, normalized=True))
     overlaps = torch.zeros_like(feat_dists)
     overlaps[gt_node_corr_indices[:, 0], gt_node_corr_indices[:, 1]] = gt_node_corr_overlaps.to(overlaps.dtype)
     pos_masks = torch.gt(overlaps, cfg.positive_overlap)
@@ -111,7 +111,7 @@ def fine_matching_loss(
     Valid points without any GT match are labelled with their dustbin slot.
     """
     src_points = apply_transform(src_node_corr_knn_points, transform)
-    dists = pairwise_distance(ref_node_corr_knn_points, src_points)  # (P, K, K)
+    dists = pairwise_sq_distance(ref_node_corr_knn_points, src_points)  # (P, K, K)
     valid = ref_node_corr_knn_masks.unsqueeze(2) & src_node_corr_knn_masks.unsqueeze(1)
     gt_corr_map = torch.lt(dists, positive_radius**2) & valid
     slack_rows = torch.eq(gt_corr_map.sum(2), 0) & ref_node_corr_knn_masks

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from hybridpoint.errors import HybridPointError
+from hybridpoint.geometry import apply_transform
 from hybridpoint.visualization.plots import (
     INLIER_COLOR,
     MAX_POINTS,
@@ -20,7 +21,6 @@ from hybridpoint.visualization.plots import (
     SALIENT_COLOR,
     SRC_COLOR,
     PathLike,
-    apply_transform,
     as_points,
     as_transform,
     correspondence_arrays,
@@ -101,7 +101,7 @@ def write_html(
     r_draw, s_draw = subsample(r, max_points), subsample(s, max_points)
     cloud(r_draw, "ref", REF_COLOR, None)
     cloud(s_draw, "src before", SRC_COLOR, "before")
-    cloud(apply_transform(t, s_draw), "src after", SRC_COLOR, "after")
+    cloud(apply_transform(s_draw, t), "src after", SRC_COLOR, "after")
 
     stats = []
     if ref_corr is not None or src_corr is not None:
@@ -111,7 +111,7 @@ def write_html(
         keep = subsample_lines(mask if mask is not None else np.ones(len(rc), bool), max_lines)
         groups = ([("correspondences", keep, "#606060")] if mask is None else
                   [("inliers", keep[mask[keep]], INLIER_COLOR), ("outliers", keep[~mask[keep]], OUTLIER_COLOR)])
-        for state, s_pts in (("before", sc), ("after", apply_transform(t, sc))):
+        for state, s_pts in (("before", sc), ("after", apply_transform(sc, t))):
             for name, idx, color in groups:
                 x, y, z = _segments(rc[idx], s_pts[idx])
                 traces.append((go.Scatter3d(x=x, y=y, z=z, mode="lines", name=f"{name} {state}",
@@ -130,8 +130,8 @@ def write_html(
     if src_nodes is not None:
         sal, non = split_nodes(src_nodes, src_num_salient, "src_nodes")
         for state, tf in (("before", np.eye(4)), ("after", t)):
-            cloud(apply_transform(tf, sal), f"src salient nodes {state}", SALIENT_COLOR, state, 5.0, "square")
-            cloud(apply_transform(tf, non), f"src non-salient nodes {state}", NON_SALIENT_NODE_COLOR, state,
+            cloud(apply_transform(sal, tf), f"src salient nodes {state}", SALIENT_COLOR, state, 5.0, "square")
+            cloud(apply_transform(non, tf), f"src non-salient nodes {state}", NON_SALIENT_NODE_COLOR, state,
                   5.0, "square")
         stats.append(f"src nodes: {len(sal)} salient + {len(non)} non-salient")
 

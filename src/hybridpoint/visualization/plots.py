@@ -25,6 +25,7 @@ from mpl_toolkits.mplot3d.art3d import Line3DCollection
 
 from hybridpoint.data.io import atomic_write
 from hybridpoint.errors import FileFormatError, PointCloudError
+from hybridpoint.geometry import apply_transform
 
 REF_COLOR = "#f0a000"  # gold/orange
 SRC_COLOR = "#1f5fd0"  # blue
@@ -60,11 +61,6 @@ def as_transform(transform: object, name: str = "transform") -> np.ndarray:
     if arr.shape != (4, 4) or not np.isfinite(arr).all():
         raise PointCloudError(f"{name} must be a finite (4, 4) matrix, got shape {arr.shape}")
     return arr
-
-
-def apply_transform(transform: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """``(N, 3)`` points mapped by a ``(4, 4)`` transform: ``R @ p + t`` for every row."""
-    return points @ transform[:3, :3].T + transform[:3, 3]
 
 
 def subsample(points: np.ndarray, max_points: int = MAX_POINTS, seed: int = SEED) -> np.ndarray:
@@ -182,9 +178,9 @@ def plot_alignment(
     """
     r = subsample(as_points(ref, "ref"), max_points)
     s = subsample(as_points(src, "src"), max_points)
-    panels = [("before", s), ("after", apply_transform(as_transform(transform), s))]
+    panels = [("before", s), ("after", apply_transform(s, as_transform(transform)))]
     if gt_transform is not None:
-        panels.append(("ground truth", apply_transform(as_transform(gt_transform, "gt_transform"), s)))
+        panels.append(("ground truth", apply_transform(s, as_transform(gt_transform, "gt_transform"))))
     fig = Figure(figsize=(5.0 * len(panels), 5.0))
     for i, (name, s_shown) in enumerate(panels):
         ax = fig.add_subplot(1, len(panels), i + 1, projection="3d")
@@ -235,7 +231,7 @@ def plot_correspondences(
     rc, sc, mask = correspondence_arrays(ref_corr, src_corr, inlier_mask)
     if transform is not None:
         t = as_transform(transform)
-        s, sc = apply_transform(t, s), apply_transform(t, sc)
+        s, sc = apply_transform(s, t), apply_transform(sc, t)
     r, s = subsample(r, max_points), subsample(s, max_points)
     shift = _display_offset(r, s, offset)
     s, sc = s + shift, sc + shift

@@ -5,13 +5,13 @@ from __future__ import annotations
 import numpy as np
 
 from hybridpoint.errors import HybridPointError
+from hybridpoint.geometry import apply_transform
 from hybridpoint.visualization.plots import (
     INLIER_COLOR,
     MAX_POINTS,
     OUTLIER_COLOR,
     REF_COLOR,
     SRC_COLOR,
-    apply_transform,
     as_points,
     as_transform,
     correspondence_arrays,
@@ -51,7 +51,7 @@ def show(
         ) from None
     t = as_transform(transform)
     geoms = []
-    for pts, color in ((as_points(ref, "ref"), REF_COLOR), (apply_transform(t, as_points(src, "src")), SRC_COLOR)):
+    for pts, color in ((as_points(ref, "ref"), REF_COLOR), (apply_transform(as_points(src, "src"), t), SRC_COLOR)):
         pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(subsample(pts, max_points)))
         pcd.paint_uniform_color(_rgb(color))
         geoms.append(pcd)
@@ -59,7 +59,7 @@ def show(
         rc, sc, mask = correspondence_arrays(ref_corr, src_corr, inlier_mask)
         k = len(rc)
         lines = o3d.geometry.LineSet(
-            o3d.utility.Vector3dVector(np.concatenate([rc, apply_transform(t, sc)])),
+            o3d.utility.Vector3dVector(np.concatenate([rc, apply_transform(sc, t)])),
             o3d.utility.Vector2iVector(np.stack([np.arange(k), np.arange(k) + k], axis=1)),
         )
         colors = np.full((k, 3), 0.4) if mask is None else np.where(

@@ -35,17 +35,15 @@ import numpy as np
 
 from ...config import get_config
 from ...errors import ConfigError
+from ...geometry import apply_transform, make_pose, relative_transform
 from .scenes import (
     Scene,
     SceneBuilder,
     SyntheticPair,
-    apply_transform,
     grid_barycentre,
     grid_first,
-    make_pose,
     overlap_ratio,
     raycast,
-    relative_transform,
     rot_x,
     rot_y,
     rot_z,

@@ -23,15 +23,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ...config import get_config
+from ...geometry import make_pose, relative_transform
 from .scenes import (
     Scene,
     SceneBuilder,
     SyntheticPair,
     grid_barycentre,
-    make_pose,
     overlap_ratio,
     raycast,
-    relative_transform,
     rot_x,
     rot_y,
     rot_z,

@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ...registration.procrustes import apply_transform as _apply_transform
+from ...geometry import apply_transform
 
 _EPS = 1e-6  # hits closer than this along the ray are ignored (rays leaving a surface)
 KINDS = ("box", "cylinder", "ellipsoid", "rect")
@@ -432,11 +432,6 @@ def overlap_ratio(ref: np.ndarray, src: np.ndarray, transform: np.ndarray, radiu
     return float(min(np.isfinite(d_src).mean(), np.isfinite(d_ref).mean()))
 
 
-def apply_transform(points: np.ndarray, transform: np.ndarray) -> np.ndarray:
-    """(N, 3) float64 ``R @ p + t`` for (4, 4) ``transform``."""
-    return _apply_transform(np.asarray(points, np.float64), np.asarray(transform, np.float64))
-
-
 def rot_z(yaw: float) -> np.ndarray:
     c, s = np.cos(yaw), np.sin(yaw)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
@@ -450,19 +445,3 @@ def rot_y(a: float) -> np.ndarray:
 def rot_x(a: float) -> np.ndarray:
     c, s = np.cos(a), np.sin(a)
     return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
-
-
-def make_pose(rotation: np.ndarray, translation) -> np.ndarray:
-    """(4, 4) float64 rigid transform."""
-    pose = np.eye(4)
-    pose[:3, :3] = rotation
-    pose[:3, 3] = translation
-    return pose
-
-
-def relative_transform(pose_ref: np.ndarray, pose_src: np.ndarray) -> np.ndarray:
-    """Transform mapping src-frame points into the ref frame, given both sensor-to-world poses (4, 4)."""
-    inv = np.eye(4)
-    inv[:3, :3] = pose_ref[:3, :3].T
-    inv[:3, 3] = -pose_ref[:3, :3].T @ pose_ref[:3, 3]
-    return inv @ pose_src
