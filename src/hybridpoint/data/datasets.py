@@ -34,7 +34,8 @@ from torch.utils.data import Dataset
 from ..config import Config, TrainConfig, get_config
 from ..errors import FileFormatError, HybridPointError, PointCloudError
 from ..geometry import make_pose
-from .io import atomic_write, read_points, read_transform, validate_points
+from ..utils.files import atomic_write
+from .io import read_points, read_transform, validate_points
 
 log = logging.getLogger("hybridpoint.data")
 

@@ -18,16 +18,15 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 import warnings
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from pathlib import Path
 from typing import IO, Any, Union
 
 import numpy as np
 
 from ..errors import FileFormatError, HybridPointError, PointCloudError
+from ..utils.files import atomic_write  # its former home: still importable from here
 
 PathLike = Union[str, "os.PathLike[str]"]
 
@@ -36,10 +35,6 @@ POINT_WRITE_FORMATS = (".ply", ".pcd", ".npy", ".xyz", ".txt", ".csv")
 TRANSFORM_FORMATS = (".txt", ".npy", ".json")
 TRANSFORM_CONVENTION = "maps src into ref (ref = R @ src + t)"
 ROTATION_TOL = 1e-4  # %.10f text round-trips are ~1e-10; 1e-4 still rejects scaled or sheared matrices
-
-_UMASK = os.umask(0)  # the umask can only be read by setting it: once, at import
-os.umask(_UMASK)
-
 
 def _oneline(exc: BaseException) -> str:
     text = " ".join(str(exc).split())
@@ -384,43 +379,6 @@ def as_points(x: Any, name: str = "points", min_points: int = 3) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------------------------- writing
-
-
-@contextmanager
-def atomic_write(path: PathLike, mode: str = "wb") -> Iterator[IO[Any]]:
-    """Yield a file that replaces ``path`` only once the block finishes without error.
-
-    The data goes to a temporary file in the same directory, is fsync'ed, then ``os.replace``'d over
-    ``path``; on any error the temporary file is removed and an existing ``path`` is left untouched.
-    ``mode`` is ``"wb"`` or ``"w"`` (UTF-8 text, ``\n`` line ends). OS errors become :class:`FileFormatError`
-    naming ``path``.
-    """
-    if mode not in ("wb", "w"):
-        raise ValueError(f"atomic_write mode must be 'wb' or 'w', got {mode!r}")
-    path = Path(os.fspath(path))
-    if path.is_dir():
-        raise _fail(path, "is a directory, cannot write a file there")
-    if not path.parent.is_dir():
-        raise _fail(path, f"cannot write: directory {path.parent} does not exist")
-    try:
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    except OSError as exc:
-        raise _fail(path, f"cannot write ({_oneline(exc)})") from None
-    try:
-        with os.fdopen(fd, mode, **({"encoding": "utf-8", "newline": "\n"} if mode == "w" else {})) as f:
-            yield f
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, path.stat().st_mode & 0o7777 if path.exists() else 0o666 & ~_UMASK)
-        os.replace(tmp, path)
-    except BaseException as exc:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        if isinstance(exc, OSError):
-            raise _fail(path, f"cannot write ({_oneline(exc)})") from None
-        raise
 
 
 def _uint8_colors(colors: Any, n: int) -> np.ndarray:

@@ -43,7 +43,8 @@ import typer
 
 from ..api import register
 from ..config import Config
-from ..data.io import atomic_write, read_points
+from ..data.io import read_points
+from ..utils.files import atomic_write
 from ..errors import ConfigError, FileFormatError, RegistrationError
 from ..registration.metrics import (inlier_ratio, kitti_success, registration_error_3dmatch,
                                     relative_rotation_error, relative_translation_error, rmse_src)

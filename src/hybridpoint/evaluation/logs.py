@@ -18,7 +18,7 @@ from typing import Literal, NamedTuple, Sequence
 
 import numpy as np
 
-from ..data.io import atomic_write
+from ..utils.files import atomic_write
 from ..errors import FileFormatError
 from ..registration.metrics import registration_error_3dmatch, relative_rotation_error, relative_translation_error
 

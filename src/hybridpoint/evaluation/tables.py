@@ -94,7 +94,7 @@ def _read_summary(path: Path) -> dict[str, Any] | None:
 
 def write_combined_tables(output_dir: Path) -> Path:
     """``output_dir/table.md`` from every ``output_dir/<benchmark>/summary.json`` present."""
-    from ..data.io import atomic_write
+    from ..utils.files import atomic_write
 
     summaries = [s for b in ORDER if (Path(output_dir) / b / "summary.json").is_file()
                  for s in [_read_summary(Path(output_dir) / b / "summary.json")] if s is not None]

@@ -100,7 +100,7 @@ def save_checkpoint(model: HybridPoint, path: str | Path, half: bool = False, ex
     """Write our safetensors checkpoint (config embedded) atomically. ``half`` stores floats as fp16."""
     from safetensors.torch import save
 
-    from ..data.io import atomic_write
+    from ..utils.files import atomic_write
 
     path = Path(path)
     state = {k: (v.half() if half and v.is_floating_point() else v).detach().cpu().contiguous()

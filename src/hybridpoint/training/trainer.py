@@ -41,7 +41,7 @@ import torch
 
 from ..config import Config, get_config
 from ..data.datasets import PairDataset, collate_pairs
-from ..data.io import atomic_write
+from ..utils.files import atomic_write
 from ..errors import CheckpointError, ConfigError, TrainingError
 from ..model.checkpoint import load_state_dict_strict, read_state_dict, save_checkpoint
 from .distributed import all_reduce_sum, all_true, barrier, dist_info, shard_indices

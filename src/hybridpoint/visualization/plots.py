@@ -23,9 +23,9 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from mpl_toolkits.mplot3d.art3d import Line3DCollection
 
-from hybridpoint.data.io import atomic_write
 from hybridpoint.errors import FileFormatError, PointCloudError
 from hybridpoint.geometry import apply_transform
+from hybridpoint.utils.files import atomic_write
 
 REF_COLOR = "#f0a000"  # gold/orange
 SRC_COLOR = "#1f5fd0"  # blue
