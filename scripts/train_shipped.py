@@ -1,4 +1,4 @@
-"""Train (or continue) a shipped model on its synthetic pairs: ``hybridpoint.training.distributed`` with the
+"""Train (or continue) a shipped model on its synthetic pairs: ``hybridpoint.training.launch`` with the
 shipped model's preset, training set and pair distances filled in.
 
 Usage: python scripts/train_shipped.py --kind indoor --out runs/indoor2 --init runs/indoor/last/model.safetensors
@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import argparse
 
-from hybridpoint.training import distributed
+from hybridpoint.training import launch
 from hybridpoint.training.shipped import NUM_TRAIN_PAIRS, OUTDOOR_PAIR_DISTANCE, PRESETS
 
 
@@ -36,7 +36,7 @@ def main() -> None:
         argv.append("--resume")
     if args.max_steps is not None:
         argv += ["--max-steps", str(args.max_steps)]
-    distributed.main(argv)
+    launch.main(argv)
 
 
 if __name__ == "__main__":

@@ -352,10 +352,10 @@ def train(
     """Train a model (Adam, StepLR, the paper's losses), resumable; several GPUs/processes with torchrun.
 
     Example: hybridpoint train -d 3dmatch --root data/3DMatch -o runs/3dmatch --val-metadata val
-    Several GPUs: torchrun --nproc_per_node 2 -m hybridpoint.training.distributed --dataset 3dmatch --root ... --out ...
+    Several GPUs: torchrun --nproc_per_node 2 -m hybridpoint.training.launch --dataset 3dmatch --root ... --out ...
     """
-    from .training.distributed import DATASETS
-    from .training.distributed import main as train_main
+    from .training.launch import DATASETS
+    from .training.launch import main as train_main
 
     if dataset not in DATASETS:
         _fail(f"unknown dataset '{dataset}' (choose from: {', '.join(DATASETS)})")

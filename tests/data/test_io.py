@@ -407,6 +407,10 @@ def test_as_points(tmp_path):
 # ------------------------------------------------------------------------------------ writing, atomic
 
 
+def _leftovers(directory: Path) -> list[str]:
+    return sorted(p.name for p in directory.iterdir() if p.name.endswith(".tmp"))
+
+
 def test_write_errors(tmp_path, monkeypatch):
     missing_dir = tmp_path / "no" / "such" / "c.ply"
     assert "does not exist" in one_line_error(FileFormatError, write_points, missing_dir, missing_dir, PTS)

@@ -134,7 +134,7 @@ def _ddp_worker(rank: int, world_size: int, root: str, out: str) -> None:
 
 
 def test_two_process_ddp_step_keeps_ranks_identical(data_root, tmp_path):
-    from hybridpoint.training.distributed import shard_indices, spawn
+    from hybridpoint.utils.distributed import shard_indices, spawn
 
     spawn(_ddp_worker, 2, str(data_root), str(tmp_path))
     w0 = torch.load(tmp_path / "rank0.pt", weights_only=True)

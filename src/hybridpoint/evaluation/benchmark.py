@@ -44,11 +44,12 @@ import typer
 from ..api import register
 from ..config import Config
 from ..data.io import read_points
-from ..utils.files import atomic_write
 from ..errors import ConfigError, FileFormatError, RegistrationError
 from ..registration.metrics import (inlier_ratio, kitti_success, registration_error_3dmatch,
                                     relative_rotation_error, relative_translation_error, rmse_src)
 from ..registration.ransac import ransac_registration
+from ..utils.distributed import cleanup, dist_info, gather_objects, setup
+from ..utils.files import atomic_write
 from .logs import LogEntry, evaluate_logs, read_info, read_log, write_log
 from .tables import format_tables, write_combined_tables
 
@@ -373,23 +374,6 @@ def _score_logs(gt_dir: Path, folders: dict[str, Path], records: list[dict], gt:
     return out
 
 
-# ------------------------------------------------------------------------------------------ distribution
-
-
-def _world() -> tuple[int, int]:
-    if torch.distributed.is_available() and torch.distributed.is_initialized():
-        return torch.distributed.get_rank(), torch.distributed.get_world_size()
-    return 0, 1
-
-
-def _gather(records: list[dict], world: int) -> list[dict]:
-    if world == 1:
-        return records
-    parts: list[Any] = [None] * world
-    torch.distributed.all_gather_object(parts, records)
-    return sorted((r for part in parts for r in part), key=lambda r: r["index"])
-
-
 # ------------------------------------------------------------------------------------------------ runner
 
 
@@ -444,11 +428,12 @@ def evaluate_benchmark(model: torch.nn.Module, benchmark: str, data_root: str | 
     gt_dir = None if kitti else (Path(gt_dir) if gt_dir is not None else _default_gt_dir(benchmark, metadata_pkl))
     gt = load_gt(gt_dir, sorted({p.scene for p in pairs})) if gt_dir is not None else None
 
-    rank, world = _world()
+    rank, world = dist_info()
     mine = pairs[rank::world]
     bar = tqdm(mine, desc=benchmark, unit="pair", file=sys.stderr, disable=not progress or rank != 0)
     records = [evaluate_pair(model, pair, kitti, num_correspondences, ransac, ransac_iterations) for pair in bar]
-    records = _gather(records, world)
+    if world > 1:
+        records = sorted(gather_objects(records), key=lambda r: r["index"])
 
     summary = summarize(benchmark, records, cfg, gt)
     summary.update(num_correspondences=num_correspondences, world_size=world, gt_dir=gt_dir,
@@ -471,16 +456,6 @@ def evaluate_benchmark(model: torch.nn.Module, benchmark: str, data_root: str | 
 
 
 # ------------------------------------------------------------------------------------------------ command
-
-
-def _distributed_device(device: str | None) -> str | None:
-    """Each torchrun worker on its own GPU (``cuda:LOCAL_RANK``) when CUDA is asked for or available."""
-    wants_cuda = device is None or device == "cuda"
-    if wants_cuda and torch.cuda.is_available():
-        local = int(os.environ.get("LOCAL_RANK", "0"))
-        torch.cuda.set_device(local)
-        return f"cuda:{local}"
-    return device
 
 
 def evaluate_command(
@@ -517,20 +492,18 @@ def evaluate_command(
         if path is not None and not Path(path).exists():
             raise FileFormatError(f"{path}: {what} does not exist")
     started = False
-    if int(os.environ.get("WORLD_SIZE", "1")) > 1 and not torch.distributed.is_initialized():
-        device = _distributed_device(device)
-        backend = "nccl" if device is not None and str(device).startswith("cuda") else "gloo"
-        torch.distributed.init_process_group(backend)
-        started = True
+    if int(os.environ.get("WORLD_SIZE", "1")) > 1:  # under torchrun: each worker on its own GPU (or CPU, gloo)
+        ctx = setup(device=device)
+        device, started = str(ctx.device), ctx.owns_group
     try:
-        rank = _world()[0]
+        rank = dist_info()[0]
         model = load_model(weights, config, device)
         summary = evaluate_benchmark(model, benchmark, data, metadata, output, gt_dir=gt_dir,
                                      num_correspondences=num_correspondences, ransac=ransac,
                                      ransac_iterations=ransac_iterations, max_pairs=max_pairs)
     finally:
         if started:
-            torch.distributed.destroy_process_group()
+            cleanup()
     if rank != 0:
         return
     if json_out:

@@ -41,10 +41,10 @@ import torch
 
 from ..config import Config, get_config
 from ..data.datasets import PairDataset, collate_pairs
+from ..utils.distributed import all_reduce_sum, all_true, barrier, dist_info, shard_indices
 from ..utils.files import atomic_write
 from ..errors import CheckpointError, ConfigError, TrainingError
 from ..model.checkpoint import load_state_dict_strict, read_state_dict, save_checkpoint
-from .distributed import all_reduce_sum, all_true, barrier, dist_info, shard_indices
 from .losses import registration_loss
 
 log = logging.getLogger("hybridpoint.training")

@@ -1,4 +1,4 @@
-"""The training entry point (``python -m hybridpoint.training.distributed``) run in-process, single process."""
+"""The training entry point (``python -m hybridpoint.training.launch``) run in-process, single process."""
 
 from __future__ import annotations
 
@@ -6,15 +6,15 @@ import torch
 
 from hybridpoint.config import get_config
 from hybridpoint.model.checkpoint import create_model, read_state_dict, save_checkpoint
-from hybridpoint.training import distributed
+from hybridpoint.training import launch
 
 
 def test_init_warm_starts_from_given_weights(tmp_path):
     cfg = get_config("indoor-small")
     init = save_checkpoint(create_model(cfg, seed=5), tmp_path / "init.safetensors")
-    distributed.main(["--dataset", "synthetic-indoor", "--root", str(tmp_path / "cache"), "--num-pairs", "2",
-                      "--config", "indoor-small", "--out", str(tmp_path / "run"), "--workers", "0",
-                      "--max-steps", "1", "--init", str(init)])
+    launch.main(["--dataset", "synthetic-indoor", "--root", str(tmp_path / "cache"), "--num-pairs", "2",
+                 "--config", "indoor-small", "--out", str(tmp_path / "run"), "--workers", "0",
+                 "--max-steps", "1", "--init", str(init)])
     trained, _ = read_state_dict(tmp_path / "run" / "last" / "model.safetensors")
     start, _ = read_state_dict(init)
     fresh = create_model(cfg, cfg.train.seed).state_dict()
