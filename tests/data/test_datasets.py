@@ -19,15 +19,14 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from hybridpoint.config import get_config
+from hybridpoint.data.collate import collate_pairs
 from hybridpoint.data.datasets import (
     KittiDataset,
     PairsCSVDataset,
     SkippedSample,
     ThreeDMatchDataset,
-    build_kitti_pairs,
-    collate_pairs,
-    voxel_downsample_open3d,
 )
+from hybridpoint.data.kitti import FCGF_VELO_TO_CAM, build_kitti_pairs, voxel_downsample_open3d
 from hybridpoint.errors import FileFormatError, PointCloudError
 from tests.conftest import DATA, require
 
@@ -275,7 +274,6 @@ def _write_velodyne(folder: Path, world: np.ndarray, poses: np.ndarray, velo_to_
 
 
 def test_build_kitti_pairs(tmp_path, caplog):
-    from hybridpoint.data.datasets import FCGF_VELO_TO_CAM
 
     rng = np.random.default_rng(1)
     world = rng.uniform([-20, -3, -20], [20, 3, 60], (3000, 3))  # camera frame: z forward, y down

@@ -1,4 +1,5 @@
-"""Training / evaluation pair datasets and their collate function (REFERENCE §7).
+"""Training / evaluation pair datasets (REFERENCE §7); their augmentation is :mod:`.augmentation`, their
+collate function :mod:`.collate`, KITTI pair preparation :mod:`.kitti`.
 
 Every dataset returns ``{"ref_points": (N, 3) float32, "src_points": (M, 3) float32, "transform": (4, 4) float32
 src → ref (``None`` when unknown), "meta": {...}}``. Formats:
@@ -7,14 +8,14 @@ src → ref (``None`` when unknown), "meta": {...}}``. Formats:
   frag_id1, overlap, pcd0, pcd1, rotation, translation``; ``pcd0`` is ref, ``pcd1`` src, ``ref = R @ src + t``),
   fragments are ``torch.save``'d NumPy arrays.
 - :class:`KittiDataset`: GeoTransformer's KITTI pair pickle (``seq_id, frame0, frame1, transform, pcd0, pcd1``,
-  ``transform`` maps pcd1 into pcd0) with ``downsampled/<seq>/<frame>.npy`` scans; :func:`build_kitti_pairs`
+  ``transform`` maps pcd1 into pcd0) with ``downsampled/<seq>/<frame>.npy`` scans; :func:`~hybridpoint.data.kitti.build_kitti_pairs`
   makes both from velodyne scans and a KITTI ``poses.txt``.
 - :class:`PairsCSVDataset`: a user's own pairs, CSV columns ``ref,src[,transform]``.
 
 Augmentation follows GeoTransformer's datasets but draws from a generator seeded per ``(seed, epoch, index)``
 (index a dataset key ``(index, epoch)``), so a sample never depends on DataLoader worker scheduling and an
 interrupted run can be resumed exactly. A bad sample (unreadable file, NaN, too few points) is logged and
-returned as a :class:`SkippedSample`, which :func:`collate_pairs` drops; ``skip_bad=False`` raises instead.
+returned as a :class:`SkippedSample`, which :func:`~hybridpoint.data.collate.collate_pairs` drops; ``skip_bad=False`` raises instead.
 """
 
 from __future__ import annotations
@@ -28,33 +29,20 @@ from pathlib import Path
 from typing import Any, Iterator, Sequence
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 from torch.utils.data import Dataset
 
-from ..config import Config, TrainConfig, get_config
-from ..errors import FileFormatError, HybridPointError, PointCloudError
+from ..config import Config, get_config
+from ..errors import FileFormatError, HybridPointError
 from ..geometry import make_pose
-from ..utils.files import atomic_write
+from .augmentation import augment_kitti, augment_rigid, random_subset, sample_rng
 from .io import read_points, read_transform, validate_points
 
 log = logging.getLogger("hybridpoint.data")
 
-__all__ = [
-    "SkippedSample", "PairDataset", "ThreeDMatchDataset", "KittiDataset", "PairsCSVDataset", "collate_pairs",
-    "augment_rigid", "augment_kitti", "build_kitti_pairs", "sample_rng", "voxel_downsample_open3d",
-]
+__all__ = ["SkippedSample", "PairDataset", "ThreeDMatchDataset", "KittiDataset", "PairsCSVDataset", "SyntheticDataset"]
 
 MIN_POINTS = 100  # a fragment with fewer points gives a degenerate pyramid (a handful of 0.2 m nodes)
 _UNSET: Any = object()
-
-# KITTI velodyne -> rectified camera 0, the constant FCGF / GeoTransformer's pair lists were made with.
-FCGF_VELO_TO_CAM = np.array([
-    [7.533745e-03, -9.999714e-01, -6.166020e-04, -4.069766e-03],
-    [1.480249e-02, 7.280733e-04, -9.998902e-01, -7.631618e-02],
-    [9.998621e-01, 7.523790e-03, 1.480755e-02, -2.717806e-01],
-    [0.0, 0.0, 0.0, 1.0],
-])
-
 
 @dataclass(frozen=True)
 class SkippedSample:
@@ -62,96 +50,6 @@ class SkippedSample:
 
     index: int
     reason: str
-
-
-def sample_rng(seed: int, epoch: int, index: int) -> np.random.Generator:
-    """The augmentation generator of one sample: a function of ``(seed, epoch, index)`` only."""
-    return np.random.default_rng([int(seed) & 0xFFFFFFFF, int(epoch), int(index)])
-
-
-def random_rotation(rng: np.random.Generator, rotation_factor: float = 1.0) -> np.ndarray:
-    """GeoTransformer's ``random_sample_rotation``: ZYX Euler angles uniform in [0, 2π / factor). (3, 3)."""
-    euler = rng.random(3) * 2 * np.pi / rotation_factor
-    return Rotation.from_euler("zyx", euler).as_matrix()
-
-
-def random_subset(points: np.ndarray, limit: int | None, rng: np.random.Generator) -> np.ndarray:
-    """At most ``limit`` points chosen uniformly without replacement (order random, as the reference)."""
-    if limit is None or len(points) <= limit:
-        return points
-    return points[rng.permutation(len(points))[:limit]]
-
-
-def max_rotation_angle(cfg: TrainConfig, epoch: int) -> float:
-    """The largest augmentation angle (degrees) of ``epoch`` under the axis-angle curriculum."""
-    final = float(cfg.augmentation_max_angle)
-    if cfg.augmentation_angle_start is None or cfg.augmentation_angle_epochs <= 0:
-        return final
-    start = float(cfg.augmentation_angle_start)
-    return min(final, start + (final - start) * epoch / cfg.augmentation_angle_epochs)
-
-
-def axis_angle_rotation(rng: np.random.Generator, cfg: TrainConfig, epoch: int) -> np.ndarray:
-    """A rotation about a random axis (or the up axis, tilted) by an angle uniform in [0, max]. (3, 3)."""
-    angle = np.deg2rad(rng.random() * max_rotation_angle(cfg, epoch))
-    if cfg.augmentation_axis == "z":
-        tilt = np.deg2rad(cfg.augmentation_tilt) * rng.random()
-        tilt_axis = np.array([np.cos(a := rng.random() * 2 * np.pi), np.sin(a), 0.0])
-        yaw = angle * (1.0 if rng.random() < 0.5 else -1.0)
-        return (Rotation.from_rotvec(tilt * tilt_axis) * Rotation.from_rotvec([0.0, 0.0, yaw])).as_matrix()
-    axis = rng.normal(size=3)
-    return Rotation.from_rotvec(angle * axis / np.linalg.norm(axis)).as_matrix()
-
-
-def _rotate_one_cloud(ref: np.ndarray, src: np.ndarray, R: np.ndarray, t: np.ndarray, rng: np.random.Generator,
-                      cfg: TrainConfig, epoch: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Rotate ref or src (probability 0.5 each) by a random rotation and keep ``ref = R @ src + t`` true."""
-    if cfg.augmentation_rotation > 0 or cfg.augmentation_max_angle is not None:
-        if cfg.augmentation_max_angle is not None:
-            aug = axis_angle_rotation(rng, cfg, epoch)
-        else:
-            aug = random_rotation(rng, cfg.augmentation_rotation)
-        if rng.random() > 0.5:
-            ref = ref @ aug.T
-            R, t = aug @ R, aug @ t
-        else:
-            src = src @ aug.T
-            R = R @ aug.T
-    return ref, src, R, t
-
-
-def augmentmake_pose(ref: np.ndarray, src: np.ndarray, transform: np.ndarray, rng: np.random.Generator,
-                  cfg: TrainConfig, epoch: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """GeoTransformer 3DMatch ``_augment_point_cloud``: rotate ONE cloud (ref or src, probability 0.5 each) by
-    a random Euler rotation, then add uniform noise ``(rand - 0.5) * augmentation_noise`` to both.
-
-    Args: ref (N, 3), src (M, 3) float64; transform (4, 4) src → ref. Returns the three updated (float64).
-    """
-    R, t = transform[:3, :3], transform[:3, 3]
-    ref, src, R, t = _rotate_one_cloud(ref, src, R, t, rng, cfg, epoch)
-    ref = ref + (rng.random(ref.shape) - 0.5) * cfg.augmentation_noise
-    src = src + (rng.random(src.shape) - 0.5) * cfg.augmentation_noise
-    return ref, src, make_pose(R, t)
-
-
-def augment_kitti(ref: np.ndarray, src: np.ndarray, transform: np.ndarray, rng: np.random.Generator,
-                  cfg: TrainConfig, epoch: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """GeoTransformer KITTI ``_augment_point_cloud``: noise, optional one-cloud rotation, a common random scale
-    in ``[min_scale, max_scale]`` and an independent uniform shift of ±``augmentation_shift`` per cloud.
-
-    Args: ref (N, 3), src (M, 3) float64; transform (4, 4) src → ref. Returns the three updated (float64).
-    """
-    R, t = transform[:3, :3], transform[:3, 3]
-    ref = ref + (rng.random(ref.shape) - 0.5) * cfg.augmentation_noise
-    src = src + (rng.random(src.shape) - 0.5) * cfg.augmentation_noise
-    ref, src, R, t = _rotate_one_cloud(ref, src, R, t, rng, cfg, epoch)
-    scale = cfg.augmentation_min_scale + (cfg.augmentation_max_scale - cfg.augmentation_min_scale) * rng.random()
-    ref, src, t = ref * scale, src * scale, t * scale
-    ref_shift = rng.uniform(-cfg.augmentation_shift, cfg.augmentation_shift, 3)
-    src_shift = rng.uniform(-cfg.augmentation_shift, cfg.augmentation_shift, 3)
-    ref, src = ref + ref_shift, src + src_shift
-    t = t - R @ src_shift + ref_shift
-    return ref, src, make_pose(R, t)
 
 
 # ------------------------------------------------------------------------------------------------ datasets
@@ -296,7 +194,7 @@ class ThreeDMatchDataset(PairDataset):
         T = _checked_transform(self.metadata_path, index, make_pose(np.asarray(e["rotation"], dtype=np.float64),
                                                                 np.asarray(e["translation"], dtype=np.float64)))
         if self.augment:
-            ref, src, T = augmentmake_pose(ref, src, T, rng, self.config.train, self.epoch)
+            ref, src, T = augment_rigid(ref, src, T, rng, self.config.train, self.epoch)
         meta = {"dataset": "3dmatch", "split": self.split, "index": index, "ref_path": str(ref_path),
                 "src_path": str(src_path), "scene_name": e.get("scene_name"), "frag_id0": e.get("frag_id0"),
                 "frag_id1": e.get("frag_id1"), "overlap": float(e["overlap"]) if "overlap" in e else None}
@@ -400,7 +298,7 @@ class PairsCSVDataset(PairDataset):
         if self.augment:
             if T is None:
                 raise FileFormatError(f"{self.csv_path}: row {index + 1} has no transform; training needs one")
-            ref, src, T = augmentmake_pose(ref, src, T, rng, self.config.train, self.epoch)
+            ref, src, T = augment_rigid(ref, src, T, rng, self.config.train, self.epoch)
         meta = {"dataset": "csv", "index": index, "ref_path": str(ref_path), "src_path": str(src_path)}
         return self._sample(ref, src, T, meta)
 
@@ -459,207 +357,3 @@ def _row_transform(row: list[str], columns: dict[str, int], base: Path, where: s
         return read_transform(base / cells[0])
     except FileFormatError as exc:
         raise FileFormatError(f"{where}: {exc}") from None
-
-
-# ------------------------------------------------------------------------------------------------- collate
-
-
-def collate_pairs(samples: Sequence[dict | SkippedSample | None], config: Config,
-                  neighbor_limits: Sequence[int] | None = None) -> dict[str, Any]:
-    """Stack pairs into one model batch (usable as a DataLoader ``collate_fn`` via ``functools.partial``).
-
-    Bad samples (``SkippedSample`` / ``None``, or a pair whose pyramid cannot be built) are dropped; their
-    reasons are returned in ``skipped`` so the trainer can log them in the main process.
-
-    Returns:
-        ``{"batch": Pyramid.to_torch() dict or None when nothing is left, "transforms": list of (4, 4) float32
-        tensors (None where unknown), "metas": list of dicts, "skipped": list of str}``.
-    """
-    import torch
-
-    from .pyramid import build_pyramid
-
-    good = [s for s in samples if isinstance(s, dict)]
-    skipped = [s.reason for s in samples if isinstance(s, SkippedSample)]
-    skipped += ["a sample was None"] * sum(s is None for s in samples)
-
-    def pyramid(pairs: list[dict]):
-        return build_pyramid([c for s in pairs for c in (s["ref_points"], s["src_points"])], config,
-                             neighbor_limits, workers=1)
-
-    pyr = None
-    if good:
-        try:
-            pyr = pyramid(good)
-        except PointCloudError:
-            kept = []
-            for s in good:  # find the culprit(s); the rest of the batch is still usable
-                try:
-                    pyramid([s])
-                    kept.append(s)
-                except PointCloudError as exc:
-                    reason = f"pair {s['meta'].get('ref_path')} / {s['meta'].get('src_path')}: {exc}"
-                    log.warning("skipping bad sample %s", reason)
-                    skipped.append(reason)
-            good = kept
-            pyr = pyramid(good) if good else None
-    transforms = [None if s["transform"] is None else torch.from_numpy(np.asarray(s["transform"], np.float32))
-                  for s in good]
-    return {"batch": None if pyr is None else pyr.to_torch("cpu"), "transforms": transforms,
-            "metas": [s["meta"] for s in good], "skipped": skipped}
-
-
-# ------------------------------------------------------------------------------------------------- KITTI
-
-
-def voxel_downsample_open3d(points: np.ndarray, voxel: float) -> np.ndarray:
-    """Open3D's ``voxel_down_sample``: barycentre per cell of a grid anchored at ``min - voxel / 2``.
-
-    Args: points (N, 3) float; voxel > 0. Returns (M, 3) float64, cells in ascending key order (Open3D's
-    order is that of a hash map, i.e. arbitrary).
-    """
-    points = np.asarray(points, dtype=np.float64)
-    cells = np.floor((points - (points.min(axis=0) - voxel / 2)) / voxel).astype(np.int64)
-    _, inverse, counts = np.unique(cells, axis=0, return_inverse=True, return_counts=True)
-    sums = np.zeros((len(counts), 3))
-    np.add.at(sums, inverse.reshape(-1), points)
-    return sums / counts[:, None]
-
-
-def _read_poses(path: Path) -> np.ndarray:
-    try:
-        data = np.loadtxt(path, dtype=np.float64, ndmin=2)
-    except (OSError, ValueError) as exc:
-        raise FileFormatError(f"{path}: not a readable KITTI poses file ({exc})") from None
-    if data.shape[1] != 12:
-        raise FileFormatError(f"{path}: expected 12 numbers per line (3x4 row-major poses), got {data.shape[1]}")
-    poses = np.tile(np.eye(4), (len(data), 1, 1))
-    poses[:, :3, :] = data.reshape(-1, 3, 4)
-    return poses
-
-
-def _read_velo_to_cam(calib_txt: Path | None) -> np.ndarray:
-    if calib_txt is None:
-        return FCGF_VELO_TO_CAM.copy()
-    for line in Path(calib_txt).read_text().splitlines():
-        if line.startswith("Tr:"):
-            T = np.eye(4)
-            T[:3, :] = np.array(line.split()[1:], dtype=np.float64).reshape(3, 4)
-            return T
-    raise FileFormatError(f"{calib_txt}: no 'Tr:' line (velodyne to camera calibration)")
-
-
-def _kitti_pairs(frames: list[int], positions: np.ndarray, min_distance: float, window: int) -> list[tuple[int, int]]:
-    """FCGF's pair rule: from frame ``cur``, the frame just before the first one > ``min_distance`` away (within
-    ``window`` frames), then continue after it. Returns (earlier, later) frame pairs."""
-    available = set(frames)
-    pairs = []
-    cur = frames[0]
-    while cur in available:
-        dist = np.linalg.norm(positions[cur:cur + window] - positions[cur], axis=1)
-        far = np.flatnonzero(dist > min_distance)
-        if len(far) == 0:
-            cur += 1
-            continue
-        nxt = cur + int(far[0]) - 1  # FCGF's "- 1": the last frame within min_distance
-        if nxt in available and nxt != cur:
-            pairs.append((cur, nxt))
-        cur = nxt + 1 if nxt > cur else cur + 1
-    return pairs
-
-
-def _icp_refine(ref: np.ndarray, src: np.ndarray, T: np.ndarray) -> np.ndarray:
-    """Open3D point-to-point ICP (0.05 m grid, 0.2 m max distance, 200 iterations) as FCGF, src → ref."""
-    import open3d as o3d
-
-    def cloud(points):
-        pcd = o3d.geometry.PointCloud()
-        pcd.points = o3d.utility.Vector3dVector(points)
-        return pcd.voxel_down_sample(0.05)
-
-    reg = o3d.pipelines.registration
-    result = reg.registration_icp(cloud(src), cloud(ref), 0.2, T, reg.TransformationEstimationPointToPoint(),
-                                  reg.ICPConvergenceCriteria(max_iteration=200))
-    return np.asarray(result.transformation)
-
-
-def build_kitti_pairs(velodyne_root: str | Path, poses_txt: str | Path, out_root: str | Path, voxel: float = 0.3,
-                      min_distance: float = 10.0, seq: str | int | None = None, calib_txt: str | Path | None = None,
-                      icp: str = "auto", window: int = 100, name: str | None = None) -> Path:
-    """Make GeoTransformer-style KITTI training data from raw velodyne scans.
-
-    Writes ``out_root/downsampled/<seq>/<frame:06d>.npy`` (float32 barycentres of a ``voxel`` grid, as
-    GeoTransformer's ``downsample_pcd.py`` with Open3D) for every frame used, and ``out_root/metadata/<name>.pkl``
-    (default ``<seq>``): dicts ``seq_id, frame0, frame1, transform, pcd0, pcd1`` with frame0 the later frame,
-    ``transform`` mapping pcd1 into pcd0, pairs chosen by FCGF's rule (:func:`_kitti_pairs`).
-
-    The GT transform is ``inv(Tr) @ inv(P0) @ P1 @ Tr`` (``P`` the camera-0 poses of ``poses.txt``, ``Tr``
-    velodyne → camera from ``calib_txt``'s ``Tr:`` line, default FCGF's constant). The reference's ICP refinement
-    is NOT reproduced unless Open3D is installed: ``icp="auto"`` refines with Open3D point-to-point ICP when
-    importable (and logs that it did not otherwise), ``"open3d"`` requires it, ``"none"`` skips it.
-
-    Args:
-        velodyne_root: folder of ``<frame>.bin`` scans (N x 4 float32). poses_txt: KITTI ``poses/<seq>.txt``.
-    Returns:
-        the path of the written pair pickle.
-    """
-    velodyne_root, out_root = Path(velodyne_root), Path(out_root)
-    bins = sorted(velodyne_root.glob("*.bin"), key=lambda p: p.stem)
-    frames = sorted(int(p.stem) for p in bins if p.stem.isdigit())
-    if not frames:
-        raise FileFormatError(f"{velodyne_root}: no <frame>.bin velodyne scans")
-    poses = _read_poses(Path(poses_txt))
-    if len(poses) <= frames[-1]:
-        raise FileFormatError(f"{poses_txt}: {len(poses)} poses but frame {frames[-1]} exists")
-    if seq is None:
-        parent = velodyne_root.parent.name if velodyne_root.name == "velodyne" else velodyne_root.name
-        seq = parent if parent.isdigit() else "00"
-    seq = f"{int(seq):02d}" if str(seq).isdigit() else str(seq)
-    velo_to_cam = _read_velo_to_cam(None if calib_txt is None else Path(calib_txt))
-    use_icp = _want_icp(icp)
-    pairs = _kitti_pairs(frames, poses[:, :3, 3], min_distance, window)
-    scan_dir = out_root / "downsampled" / seq
-    scan_dir.mkdir(parents=True, exist_ok=True)
-    by_frame = {int(p.stem): p for p in bins if p.stem.isdigit()}
-
-    def scan(frame: int) -> np.ndarray:
-        points = read_points(by_frame[frame])
-        target = scan_dir / f"{frame:06d}.npy"
-        if not target.exists():
-            with atomic_write(target) as f:
-                np.save(f, voxel_downsample_open3d(points, voxel).astype(np.float32))
-        return points
-
-    inv_velo = np.linalg.inv(velo_to_cam)
-    entries = []
-    for earlier, later in pairs:
-        T = inv_velo @ np.linalg.inv(poses[later]) @ poses[earlier] @ velo_to_cam  # earlier (src) -> later (ref)
-        src, ref = scan(earlier), scan(later)
-        if use_icp:
-            T = _icp_refine(ref, src, T)
-        entries.append({"seq_id": int(seq) if seq.isdigit() else seq, "frame0": later, "frame1": earlier,
-                        "transform": T, "pcd0": f"downsampled/{seq}/{later:06d}.npy",
-                        "pcd1": f"downsampled/{seq}/{earlier:06d}.npy"})
-    meta_dir = out_root / "metadata"
-    meta_dir.mkdir(parents=True, exist_ok=True)
-    out = meta_dir / f"{name or seq}.pkl"
-    with atomic_write(out) as f:
-        pickle.dump(entries, f)
-    log.info("wrote %d KITTI pairs to %s%s", len(entries), out, "" if use_icp else " (no ICP refinement)")
-    return out
-
-
-def _want_icp(icp: str) -> bool:
-    if icp not in ("auto", "open3d", "none"):
-        raise FileFormatError(f"icp must be 'auto', 'open3d' or 'none', got {icp!r}")
-    if icp == "none":
-        return False
-    try:
-        import open3d  # noqa: F401
-    except ImportError:
-        if icp == "open3d":
-            raise FileFormatError("icp='open3d' needs the 'open3d' package (pip install open3d)") from None
-        log.warning("open3d is not installed: KITTI pair transforms are the raw odometry poses, without the "
-                    "reference's ICP refinement")
-        return False
-    return True

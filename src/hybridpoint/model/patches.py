@@ -57,7 +57,7 @@ def point_to_node_partition(
     n, m = points.shape[0], nodes.shape[0]
     device = points.device
 
-    # Pass 1: nearest node per point (reference: pairwise_sq_distance(nodes, points).min(dim=0)).
+    # Pass 1: nearest node per point (reference: pairwise_distance(nodes, points).min(dim=0)).
     step = _chunk(n, m)
     point_to_node = torch.cat(
         [pairwise_sq_distance(nodes, points[i : i + step]).min(dim=0)[1] for i in range(0, n, step)]

@@ -40,7 +40,8 @@ import numpy as np
 import torch
 
 from ..config import Config, get_config
-from ..data.datasets import PairDataset, collate_pairs
+from ..data.collate import collate_pairs
+from ..data.datasets import PairDataset
 from ..utils.distributed import all_reduce_sum, all_true, barrier, dist_info, shard_indices
 from ..utils.files import atomic_write
 from ..errors import CheckpointError, ConfigError, TrainingError
