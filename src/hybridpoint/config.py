@@ -6,6 +6,15 @@ preset, never a copy of code::
     cfg = get_config("3dmatch")                 # HybridPoint, official 3DMatch model
     cfg = get_config("3dmatch-superpoint")      # Table 2, row 1 (GeoTransformer nodes)
     cfg = get_config("kitti", coarse={"spectral": "both"})   # override any field
+    cfg = get_config("3dmatch", pyramid={"init_voxel_size": 0.05})   # radii and sigmas follow (below)
+
+Lengths of the model and its losses (neighbour, ISS, NMS and non-salient radii, KPConv sigma, the embedding's
+``sigma_d``, the spectral-matching, LGR and ground-truth radii; fields marked ``_length``) are multiples of
+``pyramid.init_voxel_size`` by construction: :meth:`Config.replace`, :func:`get_config` overrides and
+:meth:`Config.from_dict` rescale every one of them that is not given in the same call when the voxel size
+changes, so overriding the voxel size alone keeps the model coherent. Evaluation thresholds and augmentation
+magnitudes are a benchmark's protocol and stay in metres. (Assigning ``cfg.pyramid.init_voxel_size`` directly
+rescales nothing.)
 """
 
 from __future__ import annotations
@@ -19,6 +28,11 @@ from typing import Any, Literal
 
 from .errors import ConfigError
 
+def _length(default: float) -> Any:
+    """A field in metres that scales with ``pyramid.init_voxel_size`` (see the module docstring)."""
+    return field(default=default, metadata={"scales_with_voxel": True})
+
+
 NodeMode = Literal["hybrid", "superpoint", "salient", "nonsalient"]
 SpectralBranches = Literal["none", "salient", "nonsalient", "both"]
 
@@ -29,7 +43,7 @@ class PyramidConfig:
 
     num_stages: int = 4
     init_voxel_size: float = 0.025  # level-0 grid; level i uses init_voxel_size * 2**i
-    init_radius: float = 0.0625  # neighbour radius of level 0; doubles per level
+    init_radius: float = _length(0.0625)  # neighbour radius of level 0 (2.5 voxels); doubles per level
     neighbor_limits: list[int] | None = field(default_factory=lambda: [38, 36, 36, 38])
 
     def voxel_size(self, level: int) -> float:
@@ -44,12 +58,12 @@ class SamplerConfig:
     """Hybrid point sampler (paper §2.2, REFERENCE §2). ISS runs on level ``num_stages - 2``."""
 
     node_mode: NodeMode = "hybrid"
-    iss_radius: float = 0.15
-    nms_radius: float = 0.15
+    iss_radius: float = _length(0.15)
+    nms_radius: float = _length(0.15)
     gamma21: float = 0.6
     gamma32: float = 0.6
     max_num: int = 5000
-    sigma_nonsalient: float = 0.15
+    sigma_nonsalient: float = _length(0.15)
 
 
 @dataclass
@@ -57,7 +71,7 @@ class BackboneConfig:
     """KPConv-FPN (REFERENCE §3)."""
 
     kernel_size: int = 15
-    init_sigma: float = 0.05  # KPConv influence radius of level 0, doubling per level
+    init_sigma: float = _length(0.05)  # KPConv influence radius of level 0, doubling per level
     group_norm: int = 32
     input_dim: int = 1
     init_dim: int = 64
@@ -73,7 +87,7 @@ class TransformerConfig:
     output_dim: int = 256
     num_heads: int = 4
     blocks: list[str] = field(default_factory=lambda: ["self", "cross"] * 3)
-    sigma_d: float = 0.2
+    sigma_d: float = _length(0.2)
     sigma_a: float = 15.0
     angle_k: int = 3
     reduction_a: Literal["max", "mean"] = "max"
@@ -89,7 +103,7 @@ class CoarseMatchingConfig:
     dual_normalization: bool = True
     dual_matching: bool = True  # False: one top-k over all nodes (GeoTransformer)
     spectral: SpectralBranches = "nonsalient"  # branches filtered by spectral matching
-    sm_inlier_threshold: float = 0.1
+    sm_inlier_threshold: float = _length(0.1)
     sm_num_iterations: int = 10
     sm_top_ratio: float = 0.1
     sm_scale_aware: bool = False  # option: threshold = 0.5 * last-level voxel instead of 0.1 m
@@ -102,7 +116,7 @@ class FineMatchingConfig:
     num_points_in_patch: int = 64
     num_sinkhorn_iterations: int = 100
     topk: int = 3
-    acceptance_radius: float = 0.1
+    acceptance_radius: float = _length(0.1)
     mutual: bool = True
     confidence_threshold: float = 0.05
     use_dustbin: bool = False
@@ -117,14 +131,14 @@ class FineMatchingConfig:
 class LossConfig:
     """Overlap-aware circle loss and point-matching loss (REFERENCE §7)."""
 
-    ground_truth_matching_radius: float = 0.05
+    ground_truth_matching_radius: float = _length(0.05)
     positive_margin: float = 0.1
     negative_margin: float = 1.4
     positive_optimal: float = 0.1
     negative_optimal: float = 1.4
     log_scale: float = 24.0
     positive_overlap: float = 0.1
-    positive_radius: float = 0.05
+    positive_radius: float = _length(0.05)
     weight_coarse_loss: float = 1.0
     weight_fine_loss: float = 1.0
 
@@ -202,11 +216,22 @@ class Config:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "Config":
-        return _merge(cls(), data)
+        """A config from (part of) ``to_dict()``'s output; missing fields take the defaults, lengths among them
+        scaled to the given voxel size."""
+        return cls().replace(**data)
 
     def replace(self, **overrides: Any) -> "Config":
-        """A copy with nested overrides, e.g. ``cfg.replace(coarse={"spectral": "none"})``."""
-        return _merge(copy.deepcopy(self), overrides)
+        """A copy with nested overrides, e.g. ``cfg.replace(coarse={"spectral": "none"})``; a new
+        ``pyramid.init_voxel_size`` rescales the lengths not overridden alongside it."""
+        cfg = _merge(copy.deepcopy(self), overrides)
+        _rescale_lengths(cfg, cfg.pyramid.init_voxel_size / self.pyramid.init_voxel_size, overrides)
+        return cfg
+
+    def length_fields(self) -> dict[str, float]:
+        """``{"section.field": metres}`` of every length that scales with the voxel size."""
+        return {f"{section.name}.{f.name}": getattr(getattr(self, section.name), f.name)
+                for section in dataclasses.fields(self) if dataclasses.is_dataclass(getattr(self, section.name))
+                for f in dataclasses.fields(getattr(self, section.name)) if f.metadata.get("scales_with_voxel")}
 
 
 def _merge(obj: Any, overrides: dict[str, Any]) -> Any:
@@ -222,6 +247,18 @@ def _merge(obj: Any, overrides: dict[str, Any]) -> Any:
         else:
             setattr(obj, key, list(value) if isinstance(value, tuple) else value)
     return obj
+
+
+def _rescale_lengths(cfg: Config, factor: float, overrides: dict[str, Any]) -> None:
+    """Multiply every length field of ``cfg`` that ``overrides`` does not set by ``factor``."""
+    if factor == 1.0:
+        return
+    for key in cfg.length_fields():
+        section, name = key.split(".")
+        given = overrides.get(section)
+        if not (isinstance(given, dict) and name in given):
+            sub = getattr(cfg, section)
+            setattr(sub, name, getattr(sub, name) * factor)
 
 
 # ----------------------------------------------------------------------------------------------- presets
