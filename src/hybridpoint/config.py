@@ -1,6 +1,6 @@
 """Typed configuration: one dataclass per stage, presets for datasets and the paper's ablations.
 
-Every constant is the published reference's (see ``shared/REFERENCE.md``). A dataset or an ablation is a
+Every constant is the published reference's (see ``docs/ARCHITECTURE.md``). A dataset or an ablation is a
 preset, never a copy of code::
 
     cfg = get_config("3dmatch")                 # HybridPoint, official 3DMatch model
@@ -39,7 +39,7 @@ SpectralBranches = Literal["none", "salient", "nonsalient", "both"]
 
 @dataclass
 class PyramidConfig:
-    """Grid pyramid and radius neighbours (REFERENCE §1)."""
+    """Grid pyramid and radius neighbours (ARCHITECTURE.md §1)."""
 
     num_stages: int = 4
     init_voxel_size: float = 0.025  # level-0 grid; level i uses init_voxel_size * 2**i
@@ -55,7 +55,7 @@ class PyramidConfig:
 
 @dataclass
 class SamplerConfig:
-    """Hybrid point sampler (paper §2.2, REFERENCE §2). ISS runs on level ``num_stages - 2``."""
+    """Hybrid point sampler (paper §2.2, ARCHITECTURE.md §2). ISS runs on level ``num_stages - 2``."""
 
     node_mode: NodeMode = "hybrid"
     iss_radius: float = _length(0.15)
@@ -68,7 +68,7 @@ class SamplerConfig:
 
 @dataclass
 class BackboneConfig:
-    """KPConv-FPN (REFERENCE §3)."""
+    """KPConv-FPN (ARCHITECTURE.md §3)."""
 
     kernel_size: int = 15
     init_sigma: float = _length(0.05)  # KPConv influence radius of level 0, doubling per level
@@ -80,7 +80,7 @@ class BackboneConfig:
 
 @dataclass
 class TransformerConfig:
-    """Geometric transformer (REFERENCE §3)."""
+    """Geometric transformer (ARCHITECTURE.md §3)."""
 
     input_dim: int = 1024
     hidden_dim: int = 256
@@ -95,7 +95,7 @@ class TransformerConfig:
 
 @dataclass
 class CoarseMatchingConfig:
-    """Superpoint / dual-classes patch matching (REFERENCE §4)."""
+    """Superpoint / dual-classes patch matching (ARCHITECTURE.md §4)."""
 
     num_targets: int = 128  # training: sampled GT node pairs
     overlap_threshold: float = 0.1
@@ -111,7 +111,7 @@ class CoarseMatchingConfig:
 
 @dataclass
 class FineMatchingConfig:
-    """Point matching and LGR (REFERENCE §5-6)."""
+    """Point matching and LGR (ARCHITECTURE.md §5-6)."""
 
     num_points_in_patch: int = 64
     num_sinkhorn_iterations: int = 100
@@ -129,7 +129,7 @@ class FineMatchingConfig:
 
 @dataclass
 class LossConfig:
-    """Overlap-aware circle loss and point-matching loss (REFERENCE §7)."""
+    """Overlap-aware circle loss and point-matching loss (ARCHITECTURE.md §7)."""
 
     ground_truth_matching_radius: float = _length(0.05)
     positive_margin: float = 0.1
@@ -145,7 +145,7 @@ class LossConfig:
 
 @dataclass
 class TrainConfig:
-    """Optimiser, schedule and augmentation (REFERENCE §7)."""
+    """Optimiser, schedule and augmentation (ARCHITECTURE.md §7)."""
 
     learning_rate: float = 1e-4
     weight_decay: float = 1e-6
@@ -173,7 +173,7 @@ class TrainConfig:
 
 @dataclass
 class EvalConfig:
-    """Metric thresholds (REFERENCE §8)."""
+    """Metric thresholds (ARCHITECTURE.md §8)."""
 
     acceptance_overlap: float = 0.0
     acceptance_radius: float = 0.1  # IR threshold

@@ -1,4 +1,4 @@
-"""Training augmentation of a pair (GeoTransformer's, REFERENCE §7) and the axis-angle rotation curriculum.
+"""Training augmentation of a pair (GeoTransformer's, ARCHITECTURE.md §7) and the axis-angle rotation curriculum.
 
 Every function draws from the generator it is given; :func:`sample_rng` makes that generator a function of
 ``(seed, epoch, index)`` only, so a sample never depends on DataLoader worker scheduling.

@@ -1,4 +1,4 @@
-"""Collate: stack sampled pairs into one model batch, building their pyramids (REFERENCE §1)."""
+"""Collate: stack sampled pairs into one model batch, building their pyramids (ARCHITECTURE.md §1)."""
 
 from __future__ import annotations
 

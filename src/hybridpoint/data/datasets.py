@@ -1,4 +1,4 @@
-"""Training / evaluation pair datasets (REFERENCE §7); their augmentation is :mod:`.augmentation`, their
+"""Training / evaluation pair datasets (ARCHITECTURE.md §7); their augmentation is :mod:`.augmentation`, their
 collate function :mod:`.collate`, KITTI pair preparation :mod:`.kitti`.
 
 Every dataset returns ``{"ref_points": (N, 3) float32, "src_points": (M, 3) float32, "transform": (4, 4) float32
@@ -8,14 +8,15 @@ src → ref (``None`` when unknown), "meta": {...}}``. Formats:
   frag_id1, overlap, pcd0, pcd1, rotation, translation``; ``pcd0`` is ref, ``pcd1`` src, ``ref = R @ src + t``),
   fragments are ``torch.save``'d NumPy arrays.
 - :class:`KittiDataset`: GeoTransformer's KITTI pair pickle (``seq_id, frame0, frame1, transform, pcd0, pcd1``,
-  ``transform`` maps pcd1 into pcd0) with ``downsampled/<seq>/<frame>.npy`` scans; :func:`~hybridpoint.data.kitti.build_kitti_pairs`
-  makes both from velodyne scans and a KITTI ``poses.txt``.
+  ``transform`` maps pcd1 into pcd0) with ``downsampled/<seq>/<frame>.npy`` scans;
+  :func:`~hybridpoint.data.kitti.build_kitti_pairs` makes both from velodyne scans and a KITTI ``poses.txt``.
 - :class:`PairsCSVDataset`: a user's own pairs, CSV columns ``ref,src[,transform]``.
 
 Augmentation follows GeoTransformer's datasets but draws from a generator seeded per ``(seed, epoch, index)``
 (index a dataset key ``(index, epoch)``), so a sample never depends on DataLoader worker scheduling and an
 interrupted run can be resumed exactly. A bad sample (unreadable file, NaN, too few points) is logged and
-returned as a :class:`SkippedSample`, which :func:`~hybridpoint.data.collate.collate_pairs` drops; ``skip_bad=False`` raises instead.
+returned as a :class:`SkippedSample`, which :func:`~hybridpoint.data.collate.collate_pairs` drops;
+``skip_bad=False`` raises instead.
 """
 
 from __future__ import annotations

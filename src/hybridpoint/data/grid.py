@@ -1,4 +1,4 @@
-"""KPConv-style grid subsampling of stacked clouds (REFERENCE §1, parity README §5 "Grid subsampling").
+"""KPConv-style grid subsampling of stacked clouds (ARCHITECTURE.md §1, §10).
 
 Every output point is the barycentre of the input points in one floor-grid cell, computed exactly like the
 reference C++ extension: a float32 running sum in input order times ``float32(1 / count)``. The voxel indices
@@ -47,7 +47,7 @@ def voxel_keys(points: np.ndarray, voxel_size: float) -> np.ndarray:
     inv = np.float32(1.0 / np.float64(v))  # C++: ``1. / voxel_size`` in double, then a float multiply
     origin = np.floor(points.min(axis=0) * inv) * v
     extent = np.floor((points.max(axis=0) - origin) / v) + np.float32(1)
-    # float -> size_t of a negative cell index wraps like int64 -> uint64 on x86-64 (parity README §5 item 2).
+    # float -> size_t of a negative cell index wraps like int64 -> uint64 on x86-64 (ARCHITECTURE.md §10).
     cells = np.floor((points - origin) / v).astype(np.int64).view(np.uint64)
     nx, ny = (np.uint64(int(e)) for e in extent[:2])
     return cells[:, 0] + nx * cells[:, 1] + (nx * ny) * cells[:, 2]

@@ -1,8 +1,8 @@
-"""Hybrid point sampler (paper §2.2, REFERENCE §2): salient ISS points, non-salient grid points, hybrid nodes.
+"""Hybrid point sampler (paper §2.2, ARCHITECTURE.md §2): salient ISS points, non-salient grid points, hybrid nodes.
 
 Salient points come from a weighted ISS detector with greedy NMS on the second-to-last pyramid level; the
 non-salient points are the last-level grid points farther than ``sigma`` from every salient point; the hybrid
-nodes are ``[salient; non-salient]``. Everything reproduces the reference bit for bit (parity README §5, "ISS
+nodes are ``[salient; non-salient]``. Everything reproduces the reference bit for bit (ARCHITECTURE.md §10, "ISS
 round-off hazard"): on KITTI-like data many candidates have one or two neighbours, so their λ3 is pure float
 round-off and still decides the NMS order. That is why the covariance is built in the reference's exact
 arithmetic (float32 products, float64 accumulation in neighbour order, numpy's float32 ``np.sum``).

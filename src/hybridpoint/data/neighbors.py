@@ -1,4 +1,4 @@
-"""Radius neighbours of stacked clouds (REFERENCE §1, parity README §5 "Radius neighbours").
+"""Radius neighbours of stacked clouds (ARCHITECTURE.md §1, §10).
 
 The reference (nanoflann) keeps a support point iff its squared distance, summed in float32 over x, y, z, is
 STRICTLY below ``float32(r)**2``, sorts by that distance and keeps the ``limit`` nearest. Here scipy's

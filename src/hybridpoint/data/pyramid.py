@@ -1,4 +1,4 @@
-"""The preprocessing pyramid (REFERENCE §1; the reference's ``precompute_data_stack_mode`` + HybridPoint).
+"""The preprocessing pyramid (ARCHITECTURE.md §1; the reference's ``precompute_data_stack_mode`` + HybridPoint).
 
 Level 0 is the input, level i a grid subsampling of level i-1 at ``init_voxel_size * 2**i``; the last level's
 grid points are replaced, per cloud, by the node sampler's nodes (hybrid: ``[salient; non-salient]``) BEFORE
@@ -173,7 +173,7 @@ def _sample_nodes(pool: ThreadPoolExecutor, sampler: NodeSampler, iss_inputs: li
 def _searches(pool: ThreadPoolExecutor, points: list[np.ndarray], lengths: list[np.ndarray], config: Config,
               limits: list[int], neighbors_only: bool,
               full_upsampling: bool) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
-    """All radius searches of the pyramid (REFERENCE §1), independent ones in threads."""
+    """All radius searches of the pyramid (ARCHITECTURE.md §1), independent ones in threads."""
     stages, radius = len(points), config.pyramid.radius
     trees = [job.result() for job in [pool.submit(build_trees, p, n) for p, n in zip(points, lengths)]]
 

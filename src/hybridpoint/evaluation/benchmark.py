@@ -1,4 +1,4 @@
-"""The paper's evaluation protocol (REFERENCE §8) over a benchmark's metadata, and ``hybridpoint evaluate``.
+"""The paper's evaluation protocol (ARCHITECTURE.md §8) over a benchmark's metadata, and ``hybridpoint evaluate``.
 
     summary = evaluate_benchmark(model, "3DMatch", "data/3DMatch/data", "data/3DMatch/metadata/3DMatch.pkl", "out")
 

@@ -1,4 +1,4 @@
-"""The official 3DMatch / 3DLoMatch benchmark files and registration recall (REFERENCE §8).
+"""The official 3DMatch / 3DLoMatch benchmark files and registration recall (ARCHITECTURE.md §8).
 
 * ``gt.log`` / result ``.log``: blocks of a header line ``i j n`` and a 4x4 pose that maps fragment ``j`` into
   fragment ``i`` (``n`` = number of fragments of the scene). In the metadata pkl files, ``i = frag_id0`` is the

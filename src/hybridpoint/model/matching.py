@@ -1,5 +1,5 @@
 """Patch (node) matching: superpoint matching with dual normalisation, dual-classes matching and
-spectral-matching filtering (paper §2.3, REFERENCE §4)."""
+spectral-matching filtering (paper §2.3, ARCHITECTURE.md §4)."""
 
 from __future__ import annotations
 
@@ -88,7 +88,7 @@ def dual_classes_matching(ref_feats: torch.Tensor, src_feats: torch.Tensor, ref_
                           src_points: torch.Tensor, ref_masks: torch.Tensor, src_masks: torch.Tensor,
                           ref_num_salient: int, src_num_salient: int, cfg: CoarseMatchingConfig,
                           sm_threshold: float | None = None) -> NodeMatches:
-    """Dual-classes patch matching (REFERENCE §4), or plain superpoint matching if ``cfg.dual_matching`` is off.
+    """Dual-classes patch matching (ARCHITECTURE.md §4), or plain superpoint matching if ``cfg.dual_matching`` is off.
 
     The salient × salient and non-salient × non-salient blocks are matched separately, each with its own dual
     normalisation; ``iss_select = int((Rs + Ss) / (N + M) * budget)`` salient pairs are kept, and the first

@@ -1,4 +1,4 @@
-"""Point-to-node patches and ground-truth node correspondences (REFERENCE §5, §7; parity quirk 11).
+"""Point-to-node patches and ground-truth node correspondences (ARCHITECTURE.md §5, §7, §9 quirk 11).
 
 Bit-for-bit ports of GeoTransformer's ``point_to_node_partition`` and ``get_node_correspondences``: distances
 use the reference's ``x² − 2xy + y²`` expansion (not ``cdist``) so that argmin/topk ties on lattice data break

@@ -1,4 +1,4 @@
-"""Local-to-global registration (GeoTransformer's LGR, REFERENCE §6).
+"""Local-to-global registration (GeoTransformer's LGR, ARCHITECTURE.md §6).
 
 Dense correspondences come from mutual top-k of each patch's assignment matrix; every patch with enough of
 them proposes one weighted-Procrustes transform; the hypothesis with most inliers over all correspondences is

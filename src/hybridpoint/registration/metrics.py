@@ -1,4 +1,4 @@
-"""Registration metrics (REFERENCE §8, parity ``metrics.json``).
+"""Registration metrics (ARCHITECTURE.md §8, parity ``metrics.json``).
 
 Everything accepts NumPy arrays or torch tensors (any device) and computes in float64 NumPy. Transforms are
 4x4 and map src into ref (``ref ≈ R @ src + t``).

@@ -1,7 +1,7 @@
 """Weighted Procrustes (Kabsch); the rigid-transform helpers live in :mod:`hybridpoint.geometry`.
 
 :func:`weighted_procrustes` is GeoTransformer's ``WeightedProcrustes`` (``modules/registration/procrustes.py``)
-operation for operation, so that LGR reproduces the reference transforms (REFERENCE §6, parity ``units.npz``
+operation for operation, so that LGR reproduces the reference transforms (ARCHITECTURE.md §6, parity ``units.npz``
 group (d)). All transforms are 4x4 and map *src* into the *ref* frame: ``ref ≈ R @ src + t``.
 """
 

@@ -1,4 +1,4 @@
-"""RANSAC over point correspondences: the paper's "pose2" column (RANSAC-1k, REFERENCE §6).
+"""RANSAC over point correspondences: the paper's "pose2" column (RANSAC-1k, ARCHITECTURE.md §6).
 
 Hypotheses are drawn from one seeded generator, chunk by chunk, and fitted and scored per chunk (batched
 float64 Kabsch via :func:`weighted_procrustes`, batched residuals); the chunk size depends only on the number

@@ -1,4 +1,4 @@
-"""Training losses (REFERENCE §7): overlap-aware circle loss on node features and the point-matching NLL.
+"""Training losses (ARCHITECTURE.md §7): overlap-aware circle loss on node features and the point-matching NLL.
 
 Ports of GeoTransformer's ``WeightedCircleLoss``, ``CoarseMatchingLoss``, ``FineMatchingLoss`` and
 ``OverallLoss``; the parity vectors (``losses.json``, ``units.npz`` group f) hold their values.

@@ -1,4 +1,4 @@
-"""The training loop (REFERENCE §7: GeoTransformer's Adam + StepLR schedule) with exact resume.
+"""The training loop (ARCHITECTURE.md §7: GeoTransformer's Adam + StepLR schedule) with exact resume.
 
 Layout of ``out_dir``::
 

@@ -1,7 +1,8 @@
 """Multi-process helpers (PyTorch distributed): gloo on CPU, nccl on CUDA; used by the trainer and the evaluation
 runner. Every function is a local no-op (or the identity) when no process group is initialised.
 
-Training (the launcher is :mod:`hybridpoint.training.launch`): every rank trains on its shard of the trainer's own seeded permutation (:func:`shard_indices`, like
+Training (the launcher is :mod:`hybridpoint.training.launch`): every rank trains on its shard of the trainer's
+own seeded permutation (:func:`shard_indices`, like
 ``DistributedSampler``); only rank 0 writes checkpoints, history and TensorBoard logs. :class:`Trainer` detects
 an initialised process group and wraps the model itself. The model's unused ``in_project`` layer is frozen
 (``requires_grad=False``, as it never gets a gradient in the reference either), so DDP runs with
