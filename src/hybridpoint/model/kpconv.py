@@ -152,11 +152,11 @@ class KPConv(nn.Module):
         Nothing here needs a gradient (kernel points and coordinates are fixed), so it all runs in place.
         """
         m, h, _ = neighbors.shape
-        terms = neighbors.new_empty((m, h, 7))
+        terms = neighbors.new_empty((m, h, 7))  # [x, x², 1] per neighbour, x relative to its query
         rel = torch.sub(neighbors, queries.unsqueeze(1), out=terms[..., :3])
         torch.square(rel, out=terms[..., 3:6])
         terms[..., 6] = 1.0
-        influence = (terms.view(m * h, 7) @ kernel).view(m, h, -1)
+        influence = (terms.view(m * h, 7) @ kernel).view(m, h, -1)  # (m * H, 7) @ (7, K) -> (m, H, K) = |x - k|²/σ²
         return influence.clamp_(0.0, 1.0).sqrt_().neg_().add_(1.0)
 
     def forward(self, s_feats: torch.Tensor, q_points: torch.Tensor, s_points: torch.Tensor,
@@ -171,24 +171,24 @@ class KPConv(nn.Module):
             (M, C_out) features.
         """
         pad = s_points.new_full((1, 3), _PAD_COORD)
-        padded_points = torch.cat([s_points, pad], 0)
-        padded_feats = torch.cat([s_feats, s_feats.new_zeros((1, s_feats.shape[1]))], 0)
+        padded_points = torch.cat([s_points, pad], 0)  # (N+1, 3), row N far away
+        padded_feats = torch.cat([s_feats, s_feats.new_zeros((1, s_feats.shape[1]))], 0)  # (N+1, C_in)
         # The reference divides by the neighbours whose features sum to > 0; summing before the gather gives the
         # same bits for a fraction of the work.
-        feat_positive = (padded_feats.sum(-1) > 0).to(s_feats.dtype)
-        weights = self.weights.reshape(-1, self.out_channels)
+        feat_positive = (padded_feats.sum(-1) > 0).to(s_feats.dtype)  # (N+1,)
+        weights = self.weights.reshape(-1, self.out_channels)  # (K * C_in, C_out)
         kernel = self._distance_kernel()
         outputs = []
         for start in range(0, neighbor_indices.shape[0], _CHUNK):
-            idx = neighbor_indices[start:start + _CHUNK]
+            idx = neighbor_indices[start:start + _CHUNK]  # (m, H)
             m, h = idx.shape
             flat = idx.reshape(-1)
             influence = self._influence(torch.index_select(padded_points, 0, flat).view(m, h, 3),
                                         q_points[start:start + _CHUNK], kernel)  # (m, H, K)
-            neighbor_feats = torch.index_select(padded_feats, 0, flat).view(m, h, -1)
+            neighbor_feats = torch.index_select(padded_feats, 0, flat).view(m, h, -1)  # (m, H, C_in)
             weighted = torch.bmm(influence.transpose(1, 2), neighbor_feats)  # (m, K, C_in), BLAS reads it transposed
-            neighbor_num = torch.index_select(feat_positive, 0, flat).view(m, h).sum(-1).clamp_(min=1)
-            outputs.append((weighted.reshape(m, -1) @ weights) / neighbor_num.unsqueeze(1))
+            neighbor_num = torch.index_select(feat_positive, 0, flat).view(m, h).sum(-1).clamp_(min=1)  # (m,)
+            outputs.append((weighted.reshape(m, -1) @ weights) / neighbor_num.unsqueeze(1))  # (m, C_out)
         out = torch.cat(outputs, 0) if len(outputs) != 1 else outputs[0]
         if self.bias is not None:
             out = out + self.bias
@@ -217,11 +217,11 @@ class GroupNorm(nn.Module):
         the centred squares) with torch's pairwise sums keep float32 round-off at the native kernel's level."""
         n, c = x.shape
         groups, width = self.norm.num_groups, c // self.norm.num_groups
-        mean = x.sum(0).view(groups, width).sum(1) / (n * width)
+        mean = x.sum(0).view(groups, width).sum(1) / (n * width)  # (G,) over all N points of the batch
         centred = x - mean.repeat_interleave(width)
         squares = centred * centred if torch.is_grad_enabled() else centred.square_()
-        var = squares.sum(0).view(groups, width).sum(1) / (n * width)
-        scale = (var + self.norm.eps).rsqrt().repeat_interleave(width) * self.norm.weight
+        var = squares.sum(0).view(groups, width).sum(1) / (n * width)  # (G,)
+        scale = (var + self.norm.eps).rsqrt().repeat_interleave(width) * self.norm.weight  # (C,)
         shift = self.norm.bias - mean.repeat_interleave(width) * scale
         return torch.addcmul(shift, x, scale)
 
@@ -296,7 +296,7 @@ def maxpool(x: torch.Tensor, neighbor_indices: torch.Tensor) -> torch.Tensor:
     """Max over each neighbour row; the zero padding row takes part (reference quirk). (N, C) -> (M, C)."""
     padded = torch.cat([x, x.new_zeros((1, x.shape[1]))], 0)
     if torch.is_grad_enabled() and padded.requires_grad:
-        return gather_rows(padded, neighbor_indices).amax(1)
+        return gather_rows(padded, neighbor_indices).amax(1)  # (M, H, C) -> (M, C)
     # Inference: gather and reduce row blocks of ~2 MB, which stay in the core's cache (2x faster than one
     # gather, or a running max over the columns; same bits).
     out = x.new_empty((neighbor_indices.shape[0], x.shape[1]))
@@ -310,4 +310,4 @@ def maxpool(x: torch.Tensor, neighbor_indices: torch.Tensor) -> torch.Tensor:
 def nearest_upsample(x: torch.Tensor, upsample_indices: torch.Tensor) -> torch.Tensor:
     """Features of the nearest coarse point (column 0); zero where none is within range. (N, C) -> (M, C)."""
     padded = torch.cat([x, x.new_zeros((1, x.shape[1]))], 0)
-    return torch.index_select(padded, 0, upsample_indices[:, 0])
+    return torch.index_select(padded, 0, upsample_indices[:, 0])  # (M, C): column 0, the nearest

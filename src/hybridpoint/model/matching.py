@@ -22,16 +22,16 @@ def superpoint_matching(ref_feats: torch.Tensor, src_feats: torch.Tensor, ref_ma
     Returns:
         ref indices (k,), src indices (k,) (into the given rows), scores (k,), sorted by descending score.
     """
-    ref_idx = torch.nonzero(ref_masks, as_tuple=True)[0]
-    src_idx = torch.nonzero(src_masks, as_tuple=True)[0]
+    ref_idx = torch.nonzero(ref_masks, as_tuple=True)[0]  # (N',) non-empty ref nodes
+    src_idx = torch.nonzero(src_masks, as_tuple=True)[0]  # (M',)
     empty = ref_idx.new_zeros(0)
     if ref_idx.numel() == 0 or src_idx.numel() == 0:
         return empty, empty, ref_feats.new_zeros(0)
-    scores = torch.exp(-pairwise_sq_distance(ref_feats[ref_idx], src_feats[src_idx], normalized=True))
+    scores = torch.exp(-pairwise_sq_distance(ref_feats[ref_idx], src_feats[src_idx], normalized=True))  # (N', M')
     if dual_normalization:
-        scores = (scores / scores.sum(dim=1, keepdim=True)) * (scores / scores.sum(dim=0, keepdim=True))
+        scores = (scores / scores.sum(dim=1, keepdim=True)) * (scores / scores.sum(dim=0, keepdim=True))  # (N', M')
     k = min(num_correspondences, scores.numel())
-    top_scores, flat = scores.reshape(-1).topk(k=k, largest=True)
+    top_scores, flat = scores.reshape(-1).topk(k=k, largest=True)  # (k,), (k,) indices into N' * M'
     cols = scores.shape[1]
     return ref_idx[flat // cols], src_idx[flat % cols], top_scores
 
@@ -49,13 +49,13 @@ def spectral_matching_scores(src_xyz: torch.Tensor, ref_xyz: torch.Tensor, inlie
         compatibility (n, n), leading eigenvector (n,).
     """
     sigma = inlier_threshold / 3.0
-    src_dist = torch.sqrt((src_xyz[:, None] - src_xyz[None]).pow(2).sum(-1))  # the reference's exact rounding
-    ref_dist = torch.sqrt((ref_xyz[:, None] - ref_xyz[None]).pow(2).sum(-1))
-    compat = torch.clamp(4.5 - (src_dist - ref_dist) ** 2 / (2 * sigma**2), min=0.0)
+    src_dist = torch.sqrt((src_xyz[:, None] - src_xyz[None]).pow(2).sum(-1))  # (n, n); the reference's rounding
+    ref_dist = torch.sqrt((ref_xyz[:, None] - ref_xyz[None]).pow(2).sum(-1))  # (n, n)
+    compat = torch.clamp(4.5 - (src_dist - ref_dist) ** 2 / (2 * sigma**2), min=0.0)  # (n, n)
     compat.fill_diagonal_(0.0)
-    eig = torch.ones_like(compat[:, :1])
+    eig = torch.ones_like(compat[:, :1])  # (n, 1)
     for _ in range(num_iterations):
-        eig = compat @ eig
+        eig = compat @ eig  # (n, 1)
         eig = eig / (torch.linalg.norm(eig, dim=0, keepdim=True) + 1e-6)
     return compat, eig[:, 0]
 
@@ -120,14 +120,16 @@ def dual_classes_matching(ref_feats: torch.Tensor, src_feats: torch.Tensor, ref_
     n_total = ref_feats.shape[0] + src_feats.shape[0]
     iss_select = int((rs + ss) / n_total * budget)
     sup_select = budget - iss_select
+    # (k_sal,) each: the salient x salient block, nodes [:rs] / [:ss]
     sal_r, sal_s, sal_v = superpoint_matching(ref_feats[:rs], src_feats[:ss], ref_masks[:rs], src_masks[:ss], budget,
                                               cfg.dual_normalization)
+    # (k_non,) each: the non-salient block, indices local to nodes [rs:] / [ss:]
     non_r, non_s, non_v = superpoint_matching(ref_feats[rs:], src_feats[ss:], ref_masks[rs:], src_masks[ss:], budget,
                                               cfg.dual_normalization)
     debug = {"coarse_sal": (sal_r, sal_s, sal_v), "coarse_nonsal": (non_r, non_s, non_v),
              "iss_select": iss_select, "sup_select": sup_select}
     sal_r, sal_s, sal_v = sal_r[:iss_select], sal_s[:iss_select], sal_v[:iss_select]
-    non_r, non_s, non_v = non_r[:sup_select] + rs, non_s[:sup_select] + ss, non_v[:sup_select]
+    non_r, non_s, non_v = non_r[:sup_select] + rs, non_s[:sup_select] + ss, non_v[:sup_select]  # back to node indices
     if cfg.spectral in ("salient", "both") and sal_r.numel():
         keep = sm_filter(sal_r, sal_s)
         sal_r, sal_s, sal_v = sal_r[keep], sal_s[keep], sal_v[keep]
@@ -135,6 +137,6 @@ def dual_classes_matching(ref_feats: torch.Tensor, src_feats: torch.Tensor, ref_
         keep = sm_filter(non_r, non_s)
         debug["sm_mask"] = keep
         non_r, non_s, non_v = non_r[keep], non_s[keep], non_v[keep]
-    ref_idx = torch.cat([sal_r, non_r])
+    ref_idx = torch.cat([sal_r, non_r])  # (P,) salient pairs first
     src_idx = torch.cat([sal_s, non_s])
     return NodeMatches(ref_idx, src_idx, torch.cat([sal_v, non_v]), int(sal_r.numel()), debug)

@@ -37,17 +37,17 @@ def correspondence_matrix(score_mat: torch.Tensor, ref_knn_masks: torch.Tensor, 
     """
     k_row = min(k, score_mat.shape[2])
     k_col = min(k, score_mat.shape[1])
-    row_vals, row_idx = score_mat.topk(k=k_row, dim=2)
-    ref_sel = torch.zeros_like(score_mat).scatter_(2, row_idx, row_vals) > confidence_threshold
-    col_vals, col_idx = score_mat.topk(k=k_col, dim=1)
+    row_vals, row_idx = score_mat.topk(k=k_row, dim=2)  # (P, K, k_row)
+    ref_sel = torch.zeros_like(score_mat).scatter_(2, row_idx, row_vals) > confidence_threshold  # (P, K, K)
+    col_vals, col_idx = score_mat.topk(k=k_col, dim=1)  # (P, k_col, K)
     src_sel = torch.zeros_like(score_mat).scatter_(1, col_idx, col_vals) > confidence_threshold
     corr = (ref_sel & src_sel) if mutual else (ref_sel | src_sel)
-    return corr & (ref_knn_masks.unsqueeze(2) & src_knn_masks.unsqueeze(1))
+    return corr & (ref_knn_masks.unsqueeze(2) & src_knn_masks.unsqueeze(1))  # (P, K, K) & (P, K, 1) & (P, 1, K)
 
 
 def _inlier_scores(ref: torch.Tensor, src: torch.Tensor, scores: torch.Tensor, transform: torch.Tensor,
                    radius: float) -> torch.Tensor:
-    residuals = torch.linalg.norm(ref - apply_transform(src, transform), dim=-1)
+    residuals = torch.linalg.norm(ref - apply_transform(src, transform), dim=-1)  # (C,)
     return scores * (residuals < radius).to(scores.dtype)
 
 
@@ -65,7 +65,7 @@ def local_to_global_registration(ref_knn_points: torch.Tensor, src_knn_points: t
         all dense correspondences (``nonzero`` row-major order) with their probability, and the transform.
     """
     # Non-finite probabilities only come from a broken model (e.g. exploding random weights): drop them.
-    score_mat = torch.exp(score_mat).nan_to_num(nan=0.0, posinf=0.0)
+    score_mat = torch.exp(score_mat).nan_to_num(nan=0.0, posinf=0.0)  # (P, K(+1), K(+1)) probabilities
     corr_mat = correspondence_matrix(score_mat, ref_knn_masks, src_knn_masks, cfg.topk, cfg.confidence_threshold,
                                      cfg.mutual)
     if cfg.use_dustbin:
@@ -75,10 +75,10 @@ def local_to_global_registration(ref_knn_points: torch.Tensor, src_knn_points: t
         score_mat = score_mat * node_scores.view(-1, 1, 1)
     score_mat = score_mat * corr_mat.to(score_mat.dtype)
 
-    patch_idx, ref_idx, src_idx = torch.nonzero(corr_mat, as_tuple=True)
-    ref_corr = ref_knn_points[patch_idx, ref_idx]
-    src_corr = src_knn_points[patch_idx, src_idx]
-    scores = score_mat[patch_idx, ref_idx, src_idx]
+    patch_idx, ref_idx, src_idx = torch.nonzero(corr_mat, as_tuple=True)  # (C,) each, row-major
+    ref_corr = ref_knn_points[patch_idx, ref_idx]  # (C, 3)
+    src_corr = src_knn_points[patch_idx, src_idx]  # (C, 3)
+    scores = score_mat[patch_idx, ref_idx, src_idx]  # (C,)
     debug: dict = {"corr_mat_nonzero": torch.stack([patch_idx, ref_idx, src_idx], 1)}
     if scores.numel() == 0:
         eye = torch.eye(4, dtype=ref_knn_points.dtype, device=ref_knn_points.device)
@@ -91,24 +91,25 @@ def local_to_global_registration(ref_knn_points: torch.Tensor, src_knn_points: t
         ver_scores, ver_ref, ver_src = scores, ref_corr, src_corr
 
     # Correspondences of one patch are consecutive (row-major nonzero): one chunk per patch.
-    counts = torch.bincount(patch_idx, minlength=corr_mat.shape[0])
+    counts = torch.bincount(patch_idx, minlength=corr_mat.shape[0])  # (P,) correspondences per patch
     present = counts > 0
     starts = torch.cumsum(counts, 0) - counts
     keep = counts[present] >= cfg.correspondence_threshold
-    chunk_starts, chunk_counts = starts[present][keep], counts[present][keep]
+    chunk_starts, chunk_counts = starts[present][keep], counts[present][keep]  # (H,) one hypothesis each
     debug["chunks"] = torch.stack([chunk_starts, chunk_starts + chunk_counts], 1)
     refinements = []
     if chunk_counts.numel() > 0:
         max_corr = int(chunk_counts.max())
         offsets = torch.arange(max_corr, device=scores.device)
         valid = offsets.unsqueeze(0) < chunk_counts.unsqueeze(1)  # (H, max_corr)
-        gather = (chunk_starts.unsqueeze(1) + offsets.unsqueeze(0)).clamp(max=scores.numel() - 1)
-        batch_ref = ref_corr[gather] * valid.unsqueeze(-1)
+        gather = (chunk_starts.unsqueeze(1) + offsets.unsqueeze(0)).clamp(max=scores.numel() - 1)  # (H, max_corr)
+        batch_ref = ref_corr[gather] * valid.unsqueeze(-1)  # (H, max_corr, 3), padding zeroed
         batch_src = src_corr[gather] * valid.unsqueeze(-1)
-        batch_w = scores[gather] * valid
+        batch_w = scores[gather] * valid  # (H, max_corr)
         local = weighted_procrustes(batch_src, batch_ref, batch_w)  # (H, 4, 4)
+        # (H, V): every hypothesis against every verification correspondence
         residuals = torch.linalg.norm(ver_ref.unsqueeze(0) - apply_transform(ver_src.unsqueeze(0), local), dim=2)
-        inlier_counts = (residuals < cfg.acceptance_radius).sum(1)
+        inlier_counts = (residuals < cfg.acceptance_radius).sum(1)  # (H,)
         best = int(inlier_counts.argmax())
         cur_scores = ver_scores * (residuals[best] < cfg.acceptance_radius).to(ver_scores.dtype)
         debug.update(local_transforms=local, local_inlier_counts=inlier_counts, best_index=best)
