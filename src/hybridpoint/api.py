@@ -249,10 +249,10 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
     timings["coarse_matching"] = timings.get("coarse_matching", 0.0) + timings.pop("patches", 0.0)
 
     np_ = lambda x: x.detach().cpu().numpy().astype(np.float64)  # noqa: E731
-    ref_corr, src_corr = np_(out["ref_corr_points"]), np_(out["src_corr_points"])
-    scores = out["corr_scores"].detach().cpu().numpy()
-    transform = np_(out["estimated_transform"])
-    message = out.get("failed", "")
+    ref_corr, src_corr = np_(out.registration.ref_corr_points), np_(out.registration.src_corr_points)
+    scores = out.registration.corr_scores.detach().cpu().numpy()
+    transform = np_(out.registration.transform)
+    message = out.failed
     if num_correspondences is not None and len(scores) > num_correspondences:
         top = np.argsort(-scores, kind="stable")[:num_correspondences]
         ref_corr, src_corr, scores = ref_corr[top], src_corr[top], scores[top]
@@ -269,17 +269,17 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
     # Back to the input frames: undo the per-cloud offsets, then the scale.
     transform = _unshift(transform, ref_off, src_off)
     ref_corr, src_corr = ref_corr + ref_off, src_corr + src_off
-    ref_nodes, src_nodes = np_(out["ref_points_c"]) + ref_off, np_(out["src_points_c"]) + src_off
+    ref_nodes, src_nodes = np_(out.nodes.ref_points_c) + ref_off, np_(out.nodes.src_points_c) + src_off
     if scale != 1.0:
         transform[:3, 3] /= scale
         ref_corr, src_corr, ref_nodes, src_nodes = (x / scale for x in (ref_corr, src_corr, ref_nodes, src_nodes))
     inliers, fitness, rmse = _fitness(ref_corr, src_corr, transform, cfg.fine.acceptance_radius / scale)
-    node_corr = np.stack([out["ref_node_corr_indices"].cpu().numpy(), out["src_node_corr_indices"].cpu().numpy()], 1)
+    node_corr = np.stack([out.node_corr.ref_indices.cpu().numpy(), out.node_corr.src_indices.cpu().numpy()], 1)
     timings["total"] = time.perf_counter() - start
     return RegistrationResult(
         transform=transform, ref_corr_points=ref_corr, src_corr_points=src_corr, corr_scores=scores,
         ref_nodes=ref_nodes, src_nodes=src_nodes, node_corr=node_corr.astype(np.int64),
-        num_salient=(int(out["ref_length_iss"]), int(out["src_length_iss"])), timings=timings,
+        num_salient=(out.nodes.ref_num_salient, out.nodes.src_num_salient), timings=timings,
         inlier_mask=inliers, fitness=fitness, inlier_rmse=rmse, success=not message, message=message)
 
 

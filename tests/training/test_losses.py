@@ -14,6 +14,7 @@ import pytest
 import torch
 
 from hybridpoint.config import LossConfig, from_reference_config
+from hybridpoint.model.stages import PairOutput
 from hybridpoint.training.losses import (
     coarse_matching_loss,
     fine_matching_loss,
@@ -45,7 +46,8 @@ def _units(case: Case):
 def test_registration_loss_matches_losses_json(case: Case) -> None:
     output = {key: _t(case.get("model_train", key)) for key in _OUTPUT_KEYS}
     assert output["matching_scores"].shape[0] == 128  # the sampled GT patches, not the eval predictions
-    losses = registration_loss(output, _t(case.npz("input")["transform"]), _loss_cfg(case))
+    losses = registration_loss(PairOutput.from_reference_dict(output), _t(case.npz("input")["transform"]),
+                               _loss_cfg(case))
     expected = json.loads((case.root / "losses.json").read_text())
     for key in ("coarse_loss", "fine_loss", "loss"):
         np.testing.assert_allclose(losses[key].item(), expected[key], rtol=1e-5, err_msg=key)
@@ -150,6 +152,6 @@ def test_registration_loss_weights(weights: tuple[float, float]) -> None:
         "src_node_corr_knn_masks": torch.ones(1, 2, dtype=torch.bool),
         "matching_scores": -torch.rand(1, 3, 3, generator=gen),
     }
-    losses = registration_loss(out, torch.eye(4), cfg)
+    losses = registration_loss(PairOutput.from_reference_dict(out), torch.eye(4), cfg)
     expected = weights[0] * losses["coarse_loss"] + weights[1] * losses["fine_loss"]
     torch.testing.assert_close(losses["loss"], expected)

@@ -6,13 +6,13 @@ Ports of GeoTransformer's ``WeightedCircleLoss``, ``CoarseMatchingLoss``, ``Fine
 
 from __future__ import annotations
 
-from typing import Mapping
 
 import torch
 import torch.nn.functional as F
 
 from ..config import LossConfig
 from ..geometry import apply_transform, pairwise_sq_distance
+from ..model.stages import PairOutput
 
 
 def weighted_circle_loss(
@@ -123,23 +123,19 @@ def fine_matching_loss(
     return -matching_scores[labels].mean()
 
 
-def registration_loss(
-    output: Mapping[str, torch.Tensor], transform: torch.Tensor, cfg: LossConfig
-) -> dict[str, torch.Tensor]:
-    """Weighted sum of the coarse and fine losses from a train-mode model output dict.
+def registration_loss(output: PairOutput, transform: torch.Tensor, cfg: LossConfig) -> dict[str, torch.Tensor]:
+    """Weighted sum of the coarse and fine losses from a train-mode model output.
 
-    ``output`` needs ``ref_feats_c``, ``src_feats_c``, ``gt_node_corr_indices``, ``gt_node_corr_overlaps``,
-    ``ref/src_node_corr_knn_points``, ``ref/src_node_corr_knn_masks`` and ``matching_scores``.
-    Returns ``{"coarse_loss", "fine_loss", "loss"}`` (the reference's ``c_loss``, ``f_loss``, ``loss``).
+    ``output`` needs ``features.ref/src_feats_c``, ``node_corr.gt_indices`` / ``gt_overlaps`` and
+    ``point_matches`` (the reference's ``ref_feats_c``, ``gt_node_corr_*``, ``*_node_corr_knn_*`` and
+    ``matching_scores``). Returns ``{"coarse_loss", "fine_loss", "loss"}`` (the reference's ``c_loss``,
+    ``f_loss``, ``loss``).
     """
-    coarse = coarse_matching_loss(
-        output["ref_feats_c"], output["src_feats_c"], output["gt_node_corr_indices"],
-        output["gt_node_corr_overlaps"], cfg,
-    )
+    feats, corr, matches = output.features, output.node_corr, output.point_matches
+    coarse = coarse_matching_loss(feats.ref_feats_c, feats.src_feats_c, corr.gt_indices, corr.gt_overlaps, cfg)
     fine = fine_matching_loss(
-        output["ref_node_corr_knn_points"], output["src_node_corr_knn_points"],
-        output["ref_node_corr_knn_masks"], output["src_node_corr_knn_masks"],
-        output["matching_scores"], transform, cfg.positive_radius,
+        matches.ref_knn_points, matches.src_knn_points, matches.ref_knn_masks, matches.src_knn_masks,
+        matches.matching_scores, transform, cfg.positive_radius,
     )
     loss = cfg.weight_coarse_loss * coarse + cfg.weight_fine_loss * fine
     return {"coarse_loss": coarse, "fine_loss": fine, "loss": loss}

@@ -289,7 +289,7 @@ class Trainer:
         outputs = self.model(batch, transforms=transforms, rng=rng)
         parts = []
         for out, T, meta in zip(outputs, transforms, item["metas"]):
-            if "matching_scores" not in out or out["gt_node_corr_indices"].shape[0] == 0:
+            if out.point_matches is None or out.node_corr.gt_indices.shape[0] == 0:
                 log.warning("pair %s / %s: no ground-truth node correspondence (overlap too small?); left out",
                             meta.get("ref_path"), meta.get("src_path"))
                 continue
@@ -381,13 +381,13 @@ class Trainer:
                     if T is None:
                         continue
                     sums[0] += 1
-                    if "matching_scores" in out and out["gt_node_corr_indices"].shape[0]:
+                    if out.point_matches is not None and out.node_corr.gt_indices.shape[0]:
                         losses = registration_loss(out, T, self.cfg.loss)
                         if all(torch.isfinite(losses[k]) for k in LOSS_KEYS):
                             sums[1] += 1
                             sums[2:5] += [float(losses[k]) for k in LOSS_KEYS]
-                    rmse, rre, rte = registration_metrics(out["estimated_transform"].cpu().numpy(),
-                                                          T.cpu().numpy(), out["src_points"].cpu().numpy())
+                    rmse, rre, rte = registration_metrics(out.registration.transform.cpu().numpy(),
+                                                          T.cpu().numpy(), out.nodes.src_points.cpu().numpy())
                     if rmse < self.cfg.eval.rmse_threshold:
                         sums[5:8] += [1, rre, rte]
         finally:
