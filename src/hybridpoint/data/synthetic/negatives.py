@@ -30,9 +30,10 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from ...errors import ConfigError
+from ...geometry import apply_transform, make_pose
 from .indoor import IndoorConfig, _count_ok, _screened_trajectory, fuse_fragment, make_apartment, render_frames
 from .outdoor import OutdoorConfig, make_street, render_scan, scan_pose, voxelize_scan
-from .scenes import SceneBuilder, apply_transform, make_pose, rot_z
+from .scenes import SceneBuilder, rot_z
 
 INDOOR_CASES = ("planes", "lines", "spheres", "halves", "room-vs-box", "unrelated-rooms")
 OUTDOOR_CASES = ("ground", "corridor", "halves", "unrelated-streets")
