@@ -1,4 +1,4 @@
-"""The official 3DMatch / 3DLoMatch benchmark files and registration recall (REFERENCE §8).
+"""The official 3DMatch / 3DLoMatch benchmark files and registration recall (ARCHITECTURE.md §8).
 
 * ``gt.log`` / result ``.log``: blocks of a header line ``i j n`` and a 4x4 pose that maps fragment ``j`` into
   fragment ``i`` (``n`` = number of fragments of the scene). In the metadata pkl files, ``i = frag_id0`` is the
@@ -18,7 +18,7 @@ from typing import Literal, NamedTuple, Sequence
 
 import numpy as np
 
-from ..data.io import atomic_write
+from ..utils.files import atomic_write
 from ..errors import FileFormatError
 from ..registration.metrics import registration_error_3dmatch, relative_rotation_error, relative_translation_error
 
