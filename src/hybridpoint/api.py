@@ -23,8 +23,7 @@ from .data.io import as_points
 from .errors import ConfigError, PointCloudError
 from .model.checkpoint import load_checkpoint
 from .model.hybridpoint import HybridPoint
-from .registration.procrustes import apply_transform as _apply
-from .registration.procrustes import inverse_transform
+from .geometry import apply_transform, inverse_transform
 
 # Coordinates beyond this (in metres) lose float32 precision; such clouds are shifted before the model.
 _CENTER_BEYOND = 1e3
@@ -111,14 +110,8 @@ class RegistrationResult:
         }
 
 
-def apply_transform(points: np.ndarray, transform: np.ndarray) -> np.ndarray:
-    """(N, 3) points mapped by a (4, 4) transform, in float64."""
-    return _apply(np.asarray(points, dtype=np.float64), np.asarray(transform, dtype=np.float64))
-
-
-def invert_transform(transform: np.ndarray) -> np.ndarray:
-    """Inverse of a rigid (4, 4) transform, in float64."""
-    return inverse_transform(np.asarray(transform, dtype=np.float64))
+# The public names (``hybridpoint.apply_transform`` / ``hybridpoint.invert_transform``) of the geometry ops.
+invert_transform = inverse_transform
 
 
 def default_device() -> torch.device:
@@ -394,14 +387,14 @@ class _Estimate:
     ref_corr: np.ndarray
     src_corr: np.ndarray
     scores: np.ndarray
-    out: dict
+    out: Any  # the model's PairOutput
     failed: str
     search_rotation: np.ndarray = field(default_factory=lambda: np.eye(4))
 
     def composed(self, M: np.ndarray) -> "_Estimate":
         """The estimate for the unrotated source when the network saw ``M @ src`` (M (4, 4) rigid)."""
         M_inv = inverse_transform(M)
-        return _Estimate(self.transform @ M, self.ref_corr, _apply(self.src_corr, M_inv), self.scores, self.out,
+        return _Estimate(self.transform @ M, self.ref_corr, apply_transform(self.src_corr, M_inv), self.scores, self.out,
                          self.failed, M)
 
 
@@ -413,10 +406,10 @@ def _estimate(model: HybridPoint, batch: dict, timings: dict, num_correspondence
     # The point-to-node partition feeds the node matching: report it there.
     timings["coarse_matching"] = timings.get("coarse_matching", 0.0) + timings.pop("patches", 0.0)
     np_ = lambda x: x.detach().cpu().numpy().astype(np.float64)  # noqa: E731
-    ref_corr, src_corr = np_(out["ref_corr_points"]), np_(out["src_corr_points"])
-    scores = out["corr_scores"].detach().cpu().numpy()
-    transform = np_(out["estimated_transform"])
-    failed = out.get("failed", "")
+    ref_corr, src_corr = np_(out.registration.ref_corr_points), np_(out.registration.src_corr_points)
+    scores = out.registration.corr_scores.detach().cpu().numpy()
+    transform = np_(out.registration.transform)
+    failed = out.failed or ""
     if num_correspondences is not None and len(scores) > num_correspondences:
         top = np.argsort(-scores, kind="stable")[:num_correspondences]
         ref_corr, src_corr, scores = ref_corr[top], src_corr[top], scores[top]
@@ -432,7 +425,8 @@ def _estimate(model: HybridPoint, batch: dict, timings: dict, num_correspondence
     return _Estimate(transform, ref_corr, src_corr, scores, out, failed)
 
 
-def _result(best: _Estimate, verdict, log: list[dict],  timings: dict, start: float, cfg: Config, ref_off: np.ndarray,
+
+def _result(best: _Estimate, verdict, log: list[dict], timings: dict, start: float, cfg: Config, ref_off: np.ndarray,
             src_off: np.ndarray, scale: float) -> RegistrationResult:
     """The chosen estimate back in the input frames: undo the per-cloud offsets, then the scale."""
     out = best.out
@@ -440,8 +434,8 @@ def _result(best: _Estimate, verdict, log: list[dict],  timings: dict, start: fl
     M = best.search_rotation
     transform = _unshift(best.transform, ref_off, src_off)
     ref_corr, src_corr = best.ref_corr + ref_off, best.src_corr + src_off
-    ref_nodes = np_(out["ref_points_c"]) + ref_off
-    src_nodes = _apply(np_(out["src_points_c"]), inverse_transform(M)) + src_off
+    ref_nodes = np_(out.nodes.ref_points_c) + ref_off
+    src_nodes = apply_transform(np_(out.nodes.src_points_c), inverse_transform(M)) + src_off
     if scale != 1.0:
         transform[:3, 3] /= scale
         ref_corr, src_corr, ref_nodes, src_nodes = (x / scale for x in (ref_corr, src_corr, ref_nodes, src_nodes))
@@ -450,12 +444,12 @@ def _result(best: _Estimate, verdict, log: list[dict],  timings: dict, start: fl
         T[:3, 3] /= scale
         entry["transform"] = T.tolist()
     inliers, fitness, rmse = _fitness(ref_corr, src_corr, transform, cfg.fine.acceptance_radius / scale)
-    node_corr = np.stack([out["ref_node_corr_indices"].cpu().numpy(), out["src_node_corr_indices"].cpu().numpy()], 1)
+    node_corr = np.stack([out.node_corr.ref_indices.cpu().numpy(), out.node_corr.src_indices.cpu().numpy()], 1)
     timings["total"] = time.perf_counter() - start
     return RegistrationResult(
         transform=transform, ref_corr_points=ref_corr, src_corr_points=src_corr, corr_scores=best.scores,
         ref_nodes=ref_nodes, src_nodes=src_nodes, node_corr=node_corr.astype(np.int64),
-        num_salient=(int(out["ref_length_iss"]), int(out["src_length_iss"])), timings=timings,
+        num_salient=(out.nodes.ref_num_salient, out.nodes.src_num_salient), timings=timings,
         inlier_mask=inliers, fitness=fitness, inlier_rmse=rmse, success=verdict.success,
         message=verdict.failure_reason, confidence=verdict.confidence, diagnostics=dict(verdict.features),
         num_hypotheses=len(log), search_rotation=M[:3, :3].copy(), search_log=log)

@@ -1,8 +1,8 @@
-"""Hybrid point sampler (paper §2.2, REFERENCE §2): salient ISS points, non-salient grid points, hybrid nodes.
+"""Hybrid point sampler (paper §2.2, ARCHITECTURE.md §2): salient ISS points, non-salient grid points, hybrid nodes.
 
 Salient points come from a weighted ISS detector with greedy NMS on the second-to-last pyramid level; the
 non-salient points are the last-level grid points farther than ``sigma`` from every salient point; the hybrid
-nodes are ``[salient; non-salient]``. Everything reproduces the reference bit for bit (parity README §5, "ISS
+nodes are ``[salient; non-salient]``. Everything reproduces the reference bit for bit (ARCHITECTURE.md §10, "ISS
 round-off hazard"): on KITTI-like data many candidates have one or two neighbours, so their λ3 is pure float
 round-off and still decides the NMS order. That is why the covariance is built in the reference's exact
 arithmetic (float32 products, float64 accumulation in neighbour order, numpy's float32 ``np.sum``).
@@ -19,6 +19,7 @@ from scipy.spatial import cKDTree
 
 from ..config import SamplerConfig
 from ..errors import ConfigError, PointCloudError
+from ..geometry import pairwise_sq_distance
 
 _NODE_MODES = ("hybrid", "superpoint", "salient", "nonsalient")
 
@@ -170,11 +171,9 @@ def nearest_salient_distance(grid_points: np.ndarray, salient: np.ndarray) -> np
     grid_points, salient = _as_points(grid_points, "grid points"), _as_points(salient, "salient points")
     if len(salient) == 0 or len(grid_points) == 0:
         return np.full(len(grid_points), np.inf, dtype=np.float32)
-    x2, y2 = (grid_points**2).sum(-1), (salient**2).sum(-1)
     step = max(1, _DIST_CHUNK // len(salient))  # bounds the (rows, K) block in memory
     nearest_sq = np.concatenate([
-        np.maximum(x2[i : i + step, None] - 2 * (grid_points[i : i + step] @ salient.T) + y2, 0).min(axis=1)
-        for i in range(0, len(grid_points), step)
+        pairwise_sq_distance(grid_points[i : i + step], salient).min(axis=1) for i in range(0, len(grid_points), step)
     ])
     return torch.sqrt(torch.from_numpy(nearest_sq)).numpy()
 

@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .procrustes import apply_transform
+from ..geometry import apply_transform
 
 # Hard gates (success needs all): below these an estimate is never called successful.
 GATES = {"num_inliers": 10, "constraint": 0.02, "overlap": 0.05}
