@@ -310,21 +310,20 @@ def evaluate_logs(
     gt_dir: Path = typer.Argument(..., help="Benchmark folder with <scene>/gt.log and gt.info."),
     est_dir: Path = typer.Argument(..., help="Folder with <scene>/est.log."),
     rmse_threshold: float = typer.Option(0.2, help="RMSE threshold (m) of the official criterion."),
+    present_only: bool = typer.Option(False, "--present-only", help="Score only the pairs present in the logs "
+                                      "(labelled RR(present); not the benchmark's RR)."),
     as_json: bool = typer.Option(False, "--json", help="Print JSON."),
 ) -> None:
     """Official 3DMatch-style registration recall of est.log files against gt.log / gt.info (no clouds needed).
 
     Example: hybridpoint evaluate-logs benchmarks/3DMatch results/3DMatch --json
     """
-    from .evaluation.logs import evaluate_logs as score
+    from .evaluation.logs import evaluate_logs as score, format_logs_summary, missing_warning
 
-    summary = score(gt_dir, est_dir, rmse_threshold=rmse_threshold)
-    if as_json:
-        typer.echo(json.dumps(summary))
-        return
-    for scene, rec in summary["per_scene"].items():
-        typer.echo(f"{scene:45s} RR {100 * rec['registration_recall']:6.2f} %  ({rec['pairs']} pairs)")
-    typer.echo(f"{'mean over scenes':45s} RR {100 * summary['registration_recall']:6.2f} %")
+    summary = score(gt_dir, est_dir, rmse_threshold=rmse_threshold, present_only=present_only)
+    if missing_warning(summary):
+        typer.echo(f"hybridpoint: warning: {missing_warning(summary)}", err=True)
+    typer.echo(json.dumps(summary) if as_json else format_logs_summary(summary), nl=as_json)
 
 
 @app.command()

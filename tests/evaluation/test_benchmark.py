@@ -195,8 +195,12 @@ def test_table_md_shows_the_summary(run_3dmatch):
     assert rows["IR (%)"] == f"{100 * m['inlier_ratio']:.1f}"
     assert rows["FMR (%)"] == f"{100 * m['feature_matching_recall']:.1f}"
     assert rows["RR (%)"] == f"{100 * m['LGR']['registration_recall']:.1f}"
-    assert {"RRE (°)", "RTE (m)", "3DMatch", "pairs"} <= set(rows)  # Table 1 rows and the Table 5 row
-    assert rows["pairs"] == "3"
+    assert {"RRE (°)", "RTE (m)", "3DMatch"} <= set(rows)  # Table 1 rows and the Table 5 row
+    assert rows["RMSE recall (%)"] == f"{100 * m['LGR']['rmse_recall']:.1f}"
+    assert not any("RMSE-RR" in label or label == "RR" for label in rows)  # "RR" is the official one only
+    # how many pairs entered each metric: 3 evaluated, 2 of them non-consecutive (the official RR's)
+    assert rows["pairs (IR, FMR, RMSE recall)"] == "3" and rows["RR pairs (j > i + 1)"] == "2"
+    assert "3DMatch: RR over 2 of 3 pairs (non-consecutive, gt.info); IR, FMR and RMSE recall over all 3 pairs" in table
 
 
 # ------------------------------------------------------------------------- 3DLoMatch: top-N and RANSAC

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import pickle
 from pathlib import Path
 
@@ -9,7 +10,8 @@ import numpy as np
 import pytest
 
 from hybridpoint.errors import FileFormatError
-from hybridpoint.evaluation.logs import LogEntry, evaluate_logs, read_info, read_log, write_log
+from hybridpoint.evaluation.logs import (LogEntry, evaluate_logs, evaluate_poses, format_logs_summary, missing_warning,
+                                        read_info, read_log, write_log)
 from tests.conftest import DATA, require
 
 BENCHMARKS = DATA / "3dmatch_mini" / "metadata" / "benchmarks"
@@ -175,3 +177,66 @@ def test_duplicate_pair_in_results(tmp_path):
     write_log(tmp_path / scene / "est.log", logs[scene] + logs[scene][:1])
     with pytest.raises(FileFormatError, match="appears twice"):
         evaluate_logs(BENCHMARKS / "3DMatch", tmp_path)
+
+
+def test_present_only_scores_the_pairs_present(tmp_path):
+    """13 counted pairs of one scene present: the benchmark RR counts the other 1,266 as failures, present_only
+    scores the 13 alone (and the scenes without any estimate are left out)."""
+    logs = _copy_gt_as_est("3DMatch", tmp_path)
+    scene = "sun3d-hotel_umd-maryland_hotel3"
+    kept = [e for e in logs[scene] if e.j > e.i + 1][:13]
+    kept[0] = kept[0]._replace(transform=_shift(kept[0].transform, 0.3))  # one failure among the 13
+    for name in logs:
+        (tmp_path / name / "est.log").unlink()
+    write_log(tmp_path / scene / "est.log", kept)
+    full = evaluate_logs(BENCHMARKS / "3DMatch", tmp_path)
+    assert full["pairs"] == full["counted_pairs"] == 1279 and full["missing"] == 1266 and not full["present_only"]
+    assert full["registration_recall"] == pytest.approx(12 / 26 / 8)
+    subset = evaluate_logs(BENCHMARKS / "3DMatch", tmp_path, present_only=True)
+    assert subset["pairs"] == 13 and subset["counted_pairs"] == 1279 and subset["missing"] == 1266
+    assert subset["registration_recall"] == pytest.approx(12 / 13) and subset["present_only"]
+    assert [s for s, r in subset["per_scene"].items() if r["pairs"]] == [scene]
+
+    text = format_logs_summary(full)
+    assert "RR over 1279 counted pairs" in text and "13 estimated, 1266 missing (counted as failures)" in text
+    assert f"{scene:45s} RR  46.15 %  (26 pairs, 13 missing)" in text
+    assert "1266 of 1279 counted pairs have no estimate" in missing_warning(full)
+    text = format_logs_summary(subset)
+    assert "RR(present)  92.31 %" in text and "present pairs only: 13 of 1279" in text
+    assert "not the benchmark's RR" in text and missing_warning(subset) is None
+    assert "\nRR " not in text and " RR " not in text  # never labelled as the benchmark's RR
+
+
+def test_evaluate_poses_equals_evaluate_logs(tmp_path):
+    logs = _copy_gt_as_est("3DLoMatch", tmp_path)
+    poses = {scene: {(e.i, e.j): _shift(e.transform, 0.25 * (k % 2)) for k, e in enumerate(entries)}
+             for scene, entries in list(logs.items())[:3]}
+    for name in logs:
+        (tmp_path / name / "est.log").unlink()
+    for scene, pose in poses.items():
+        write_log(tmp_path / scene / "est.log", [LogEntry(i, j, 0, T) for (i, j), T in pose.items()])
+    for present_only in (False, True):
+        from_files = evaluate_logs(BENCHMARKS / "3DLoMatch", tmp_path, present_only=present_only)
+        in_memory = evaluate_poses(BENCHMARKS / "3DLoMatch", poses, present_only=present_only)
+        for key in ("registration_recall", "pairs", "successes", "missing", "rre", "rte"):
+            assert in_memory[key] == pytest.approx(from_files[key], rel=1e-6), key
+    with pytest.raises(FileFormatError, match="no ground truth for scene 'nowhere'"):
+        evaluate_poses(BENCHMARKS / "3DLoMatch", {"nowhere": {}})
+
+
+def test_evaluate_logs_cli_warns_and_labels(tmp_path):
+    import subprocess
+    import sys
+
+    logs = _copy_gt_as_est("3DMatch", tmp_path)
+    for name in list(logs)[1:]:
+        (tmp_path / name / "est.log").unlink()
+    cmd = [sys.executable, "-m", "hybridpoint.cli", "evaluate-logs", str(BENCHMARKS / "3DMatch"), str(tmp_path)]
+    full = subprocess.run(cmd, capture_output=True, text=True)
+    assert full.returncode == 0, full.stderr
+    assert "hybridpoint: warning:" in full.stderr and "have no estimate and count as failed" in full.stderr
+    assert "missing (counted as failures)" in full.stdout
+    subset = subprocess.run(cmd + ["--present-only", "--json"], capture_output=True, text=True)
+    assert subset.returncode == 0 and "warning" not in subset.stderr
+    data = json.loads(subset.stdout)
+    assert data["present_only"] and data["registration_recall"] == 1.0 and data["missing"] > 0

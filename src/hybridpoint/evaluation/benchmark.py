@@ -6,8 +6,9 @@ Every pair of the metadata is registered with :func:`hybridpoint.api.register` (
 fragments are pre-voxelised and fed as is, like the reference) and scored:
 
 * IR over the (optionally top-N) correspondences at ``cfg.eval.acceptance_radius``; FMR: IR ≥
-  ``cfg.eval.inlier_ratio_threshold``; the reference Evaluator's RMSE (:func:`rmse_src`) with RR = RMSE <
-  ``cfg.eval.rmse_threshold``; RRE / RTE against the metadata ground truth.
+  ``cfg.eval.inlier_ratio_threshold``; the reference Evaluator's RMSE (:func:`rmse_src`) with "RMSE recall" (key
+  ``rmse_recall``) = share of pairs with RMSE < ``cfg.eval.rmse_threshold`` (not "RR", which is only ever the
+  official criterion below); RRE / RTE against the metadata ground truth.
 * 3DMatch / 3DLoMatch: the official registration recall with ``gt.info`` (pairs with ``frag_id1 > frag_id0 + 1``,
   error ``ξᵀΣξ/Σ00 < rmse_threshold²``, recall per scene then over scenes, RRE / RTE over the successful pairs
   per scene then over scenes, all against the ``gt.log`` poses exactly as :func:`evaluate_logs`); IR / FMR per scene
@@ -354,7 +355,7 @@ def _score_logs(gt_dir: Path, folders: dict[str, Path], records: list[dict], gt:
                 metrics: dict, threshold: float) -> dict:
     """Official scoring of the written logs: over the whole benchmark (missing pairs fail) and over the
     evaluated pairs only, which must reproduce the inline recall."""
-    keep = ("registration_recall", "rre", "rte", "pairs", "successes", "missing")
+    keep = ("registration_recall", "rre", "rte", "pairs", "counted_pairs", "successes", "missing")
     out = {}
     with tempfile.TemporaryDirectory(prefix="hybridpoint-gt-") as tmp:
         _write_gt_subset(Path(tmp), records, gt)
