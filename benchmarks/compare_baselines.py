@@ -1,11 +1,16 @@
 """Our model against Open3D FPFH + RANSAC (and + point-to-plane ICP), in one process, on the same real pairs.
 
-Lists: 3DMatch / 3DLoMatch (shared/data/3dmatch_mini, RR: mean src displacement under inv(T_gt) T_est < 0.2 m,
-as the data README's FPFH figures) and KITTI (shared/data/kitti_scans, frame 0 vs 2-5 against the ICP pseudo
-ground truth, RR: RRE < 5° and RTE < 2 m; a smoke test, not an accuracy claim).
-Per method and list: RR, mean RRE / RTE over the successful pairs, IR / FMR (IR ≥ 5 %) where the method has
-correspondences (ours: the dense correspondences; FPFH: the nearest-neighbour feature matches RANSAC samples
-from, mutual filter off) and seconds per pair.
+Lists: 3DMatch / 3DLoMatch (shared/data/3dmatch_mini) and KITTI (shared/data/kitti_scans, frame 0 vs 2-5 against
+the ICP pseudo ground truth; a smoke test, not an accuracy claim).
+Per method and list:
+* RR, the official criterion only: 3DMatch / 3DLoMatch the gt.info error < 0.2² on the non-consecutive pairs of the
+  list, per scene then over scenes (``hybridpoint evaluate``'s RR restricted to these pairs, ``evaluate_poses``
+  with ``present_only``; "RR pairs" says how many entered it); KITTI RRE < 5° and RTE < 2 m over every pair.
+* RMSE recall (3DMatch / 3DLoMatch): share of all pairs whose mean src displacement under inv(T_gt) T_est (the
+  reference Evaluator's RMSE) is < 0.2 m, as the data README's FPFH figures.
+* mean RRE / RTE over the pairs that succeed by RMSE recall (KITTI: by RR), IR / FMR (IR ≥ 5 %) where the method
+  has correspondences (ours: the dense correspondences; FPFH: the nearest-neighbour feature matches RANSAC
+  samples from, mutual filter off) and seconds per pair.
 
 Usage: python benchmarks/compare_baselines.py [--weights W --config C] [--kitti-weights W --kitti-config C]
            [--lists 3DMatch 3DLoMatch KITTI] [--max-pairs N] [--ransac-iterations 100000]
@@ -19,17 +24,19 @@ import argparse
 import pickle
 import time
 from pathlib import Path
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from hybridpoint.data.grid import grid_subsample
 from hybridpoint.data.io import read_points
+from hybridpoint.evaluation.logs import evaluate_poses
 from hybridpoint.registration import metrics as M
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
-# list -> (FPFH voxel, IR radius of the correspondences, success test on (T_gt, T_est, src points)).
+# list -> (FPFH voxel, IR radius of the correspondences, per-pair success test on (T_gt, T_est, src points):
+# RMSE recall's for 3DMatch / 3DLoMatch, RR's for KITTI).
 SETTINGS = {
     "3DMatch": (0.05, 0.1, lambda T_gt, T, src: M.rmse_src(src, T_gt, T) < 0.2),
     "3DLoMatch": (0.05, 0.1, lambda T_gt, T, src: M.rmse_src(src, T_gt, T) < 0.2),
@@ -42,15 +49,29 @@ KITTI_INPUT_VOXEL = 0.3  # the KITTI benchmark feeds 0.3 m voxel-downsampled sca
 Method = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray | None, np.ndarray | None]]
 
 
-def load_pairs(name: str, max_pairs: int | None) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    """(src (N, 3), ref (M, 3), T_gt (4, 4) src -> ref) float64 for the pairs of one list."""
+class Pair(NamedTuple):
+    """src (N, 3), ref (M, 3), T_gt (4, 4) src -> ref, float64; key (scene, frag_id0, frag_id1) for gt.log lists."""
+
+    src: np.ndarray
+    ref: np.ndarray
+    T_gt: np.ndarray
+    key: tuple[str, int, int] | None = None
+
+
+def gt_dir(name: str) -> Path | None:
+    """The official gt.log / gt.info folder of a 3DMatch-type list (None for KITTI)."""
+    return None if name == "KITTI" else DATA / "3dmatch_mini" / "metadata" / "benchmarks" / name
+
+
+def load_pairs(name: str, max_pairs: int | None) -> list[Pair]:
+    """The pairs of one list."""
     pairs = []
     if name == "KITTI":
         root = DATA / "kitti_scans"
         rows = np.loadtxt(root / "pseudo_gt_icp_to_frame0.txt", comments="#")
         ref = read_points(root / "000000.bin")
         for row in rows[rows[:, 1] >= 2]:
-            pairs.append((read_points(root / f"{int(row[1]):06d}.bin"), ref, row[2:].reshape(4, 4)))
+            pairs.append(Pair(read_points(root / f"{int(row[1]):06d}.bin"), ref, row[2:].reshape(4, 4)))
     else:
         root = DATA / "3dmatch_mini"
         with open(root / "metadata" / f"{name}.pkl", "rb") as f:
@@ -58,7 +79,8 @@ def load_pairs(name: str, max_pairs: int | None) -> list[tuple[np.ndarray, np.nd
         for e in entries[:max_pairs]:
             T = np.eye(4)
             T[:3, :3], T[:3, 3] = e["rotation"], e["translation"]
-            pairs.append((read_points(root / "data" / e["pcd1"]), read_points(root / "data" / e["pcd0"]), T))
+            pairs.append(Pair(read_points(root / "data" / e["pcd1"]), read_points(root / "data" / e["pcd0"]), T,
+                              (e["scene_name"], int(e["frag_id0"]), int(e["frag_id1"]))))
     return pairs[:max_pairs]
 
 
@@ -113,22 +135,43 @@ def fpfh_methods(voxel: float, iterations: int) -> dict[str, Method]:
     return {"FPFH+RANSAC": ransac, "FPFH+RANSAC+ICP": lambda s, r: ransac(s, r, icp=True)}
 
 
-def evaluate(method: Method, pairs, ir_radius: float, success) -> dict[str, float]:
-    """RR, mean RRE/RTE over successes, mean IR, FMR (NaN without correspondences) and seconds per pair."""
-    ok, rre, rte, ir, secs = [], [], [], [], []
-    for src, ref, T_gt in pairs:
+def official_recall(name: str, poses: dict[tuple[str, int, int], np.ndarray]) -> tuple[float, int]:
+    """RR of a 3DMatch-type list (gt.info, non-consecutive pairs, per scene then over scenes) and its pair count."""
+    by_scene: dict[str, dict[tuple[int, int], np.ndarray]] = {}
+    for (scene, i, j), T in poses.items():
+        by_scene.setdefault(scene, {})[(i, j)] = T
+    scored = evaluate_poses(gt_dir(name), by_scene, present_only=True)
+    rr = scored["registration_recall"]
+    return (float("nan") if rr is None else rr), scored["pairs"]
+
+
+def evaluate(method: Method, pairs: list, ir_radius: float, success, name: str | None = None) -> dict[str, float]:
+    """RR and RMSE recall (see the module docstring), mean RRE/RTE over ``success``-ful pairs, mean IR, FMR (NaN
+    without correspondences) and seconds per pair. ``success`` is the per-pair test of SETTINGS; RR is the
+    official gt.info recall when the pairs carry keys (``name`` names their list), else the share of successes."""
+    ok, rre, rte, ir, secs, poses = [], [], [], [], [], {}
+    for pair in pairs:
+        src, ref, T_gt = pair[:3]
         t0 = time.perf_counter()
         T, ref_corr, src_corr = method(src, ref)
         secs.append(time.perf_counter() - t0)
         ok.append(bool(success(T_gt, T, src)))
+        if len(pair) > 3 and pair[3] is not None:
+            poses[pair[3]] = T
         if ok[-1]:
             rre.append(M.relative_rotation_error(T_gt, T))
             rte.append(M.relative_translation_error(T_gt, T))
         if ref_corr is not None:
             ir.append(M.inlier_ratio(ref_corr, src_corr, T_gt, ir_radius))
     mean = lambda x: float(np.mean(x)) if len(x) else float("nan")  # noqa: E731
-    return {"RR": mean(ok), "RRE": mean(rre), "RTE": mean(rte), "IR": mean(ir),
-            "FMR": mean(np.asarray(ir) >= FMR_THRESHOLD) if ir else float("nan"), "s/pair": mean(secs), "n": len(pairs)}
+    if poses and name is not None:
+        rr, rr_pairs = official_recall(name, poses)
+        rmse_recall = mean(ok)
+    else:
+        rr, rr_pairs, rmse_recall = mean(ok), len(pairs), float("nan")
+    return {"RR": rr, "RR_pairs": rr_pairs, "rmse_recall": rmse_recall, "RRE": mean(rre), "RTE": mean(rte),
+            "IR": mean(ir), "FMR": mean(np.asarray(ir) >= FMR_THRESHOLD) if ir else float("nan"),
+            "s/pair": mean(secs), "n": len(pairs)}
 
 
 def main() -> None:
@@ -165,18 +208,34 @@ def main() -> None:
         if have_o3d:
             methods.update(fpfh_methods(voxel, args.ransac_iterations))
         for label, method in methods.items():
-            rows.append((name, label, evaluate(method, pairs, ir_radius, success)))
+            rows.append((name, label, evaluate(method, pairs, ir_radius, success, name)))
             print(f"  done {name} {label}", flush=True)
 
-    cols = ["n", "RR", "RRE", "RTE", "IR", "FMR", "s/pair"]
-    print(f"\n{'list':<10}{'method':<17}" + "".join(f"{c:>9}" for c in cols))
+    print("\n" + format_rows(rows))
+
+
+COLUMNS = ["n", "RR", "RR pairs", "RMSE recall", "RRE", "RTE", "IR", "FMR", "s/pair"]
+
+
+def format_rows(rows: list[tuple[str, str, dict]]) -> str:
+    """The comparison table (fixed-width text) and its legend."""
+    width = {c: max(9, len(c) + 2) for c in COLUMNS}
+    lines = [f"{'list':<10}{'method':<17}" + "".join(f"{c:>{width[c]}}" for c in COLUMNS)]
     for name, label, r in rows:
-        fmt = lambda v, spec, unit: f"{'-':>9}" if np.isnan(v) else f"{v:>8{spec}}{unit}"  # noqa: E731
-        cells = [f"{r['n']:>9d}", fmt(100 * r["RR"], ".1f", "%"), fmt(r["RRE"], ".2f", "°"), fmt(r["RTE"], ".3f", "m"),
-                 fmt(100 * r["IR"], ".1f", "%"), fmt(100 * r["FMR"], ".1f", "%"), f"{r['s/pair']:>9.2f}"]
-        print(f"{name:<10}{label:<17}" + "".join(cells))
-    print("RRE/RTE: mean over successful pairs; IR at 0.1 m (KITTI 1.0 m), FMR: IR ≥ 5 %; FPFH IR/FMR: the NN "
-          "feature matches RANSAC samples from (same for +ICP); KITTI GT is ICP pseudo GT.")
+        def fmt(key: str, column: str, scale: float, spec: str, unit: str) -> str:
+            v, w = r[key], width[column]
+            return f"{'-':>{w}}" if np.isnan(v) else f"{scale * v:>{w - len(unit)}{spec}}{unit}"
+
+        cells = [f"{r['n']:>{width['n']}d}", fmt("RR", "RR", 100, ".1f", "%"),
+                 f"{r['RR_pairs']:>{width['RR pairs']}d}", fmt("rmse_recall", "RMSE recall", 100, ".1f", "%"),
+                 fmt("RRE", "RRE", 1, ".2f", "°"), fmt("RTE", "RTE", 1, ".3f", "m"), fmt("IR", "IR", 100, ".1f", "%"),
+                 fmt("FMR", "FMR", 100, ".1f", "%"), f"{r['s/pair']:>{width['s/pair']}.2f}"]
+        lines.append(f"{name:<10}{label:<17}" + "".join(cells))
+    lines.append("RR: official criterion (3DMatch/3DLoMatch: gt.info on the non-consecutive pairs, per scene; KITTI: "
+                 "RRE < 5° and RTE < 2 m). RMSE recall: share of all pairs with RMSE < 0.2 m. RRE/RTE: mean over "
+                 "the RMSE-recall successes (KITTI: RR successes); IR at 0.1 m (KITTI 1.0 m), FMR: IR ≥ 5 %; FPFH "
+                 "IR/FMR: the NN feature matches RANSAC samples from (same for +ICP); KITTI GT is ICP pseudo GT.")
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":

@@ -1,16 +1,21 @@
 """Learning curves of a training run: loss per step, and registration recall per checkpoint snapshot.
 
 For every ``RUN/snapshots/*.safetensors`` (copies of ``RUN/last/model.safetensors`` taken while training; the
-step is read from the file's metadata) and ``RUN/last``: registration recall on held-out synthetic pairs
-(``--val-pairs`` pairs of seed 9000, never trained on) and on real data, evaluation only — indoor: the
-3DMatch / 3DLoMatch mini lists (RMSE < 0.2 m), outdoor: the KITTI-format scans (frame 0 vs 2-5, RRE < 5°,
-RTE < 2 m), as ``compare_baselines.py`` measures them. Appends to ``OUT/curves.csv`` (steps already there are
-not evaluated again) and draws ``OUT/curves.png`` (smoothed training losses and the recalls).
+step is read from the file's metadata) and ``RUN/last``: recalls on held-out synthetic pairs (``--val-pairs`` pairs
+of seed 9000, never trained on) and on real data, evaluation only, as ``compare_baselines.py`` measures them —
+indoor: ``synthetic_val_rmse_recall`` (RMSE < 0.2 m; synthetic pairs have no gt.info) and for the 3DMatch /
+3DLoMatch mini lists ``*_RR`` (the official gt.info criterion on their non-consecutive pairs, per scene) and
+``*_rmse_recall`` (RMSE < 0.2 m, all pairs); outdoor: ``synthetic_val_RR`` and ``KITTI_RR`` (KITTI's RR:
+RRE < 5°, RTE < 2 m; the KITTI-format scans, frame 0 vs 2-5). Appends to ``OUT/curves.csv`` (steps already there
+are not evaluated again; older files, whose ``*_RR`` columns held the RMSE recall, are renamed on reading) and
+draws ``OUT/curves.png`` (smoothed training losses and the recalls). ``--replot`` only redraws the PNG from
+``curves.csv`` and the runs' ``history.jsonl`` (no snapshot needed, nothing evaluated).
 
 Several runs that continue one another (a warm start) are given as ``RUN:OFFSET``, OFFSET being the step the
 later run started from: ``runs/indoor:0 runs/indoor2:400``.
 
 Usage: python benchmarks/learning_curves.py runs/indoor --kind indoor --out docs/curves/indoor [--val-pairs 12]
+       python benchmarks/learning_curves.py checkpoints/indoor --kind indoor --out docs/curves/indoor --replot
 """
 
 from __future__ import annotations
@@ -27,8 +32,36 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from compare_baselines import DATA, SETTINGS, evaluate, load_pairs, our_method  # noqa: E402
 
-COLUMNS = ["step", "train_loss", "coarse_loss", "fine_loss", "synthetic_val_RR", "3DMatch_RR", "3DLoMatch_RR",
-           "KITTI_RR", "seconds"]
+LOSSES = ["train_loss", "coarse_loss", "fine_loss"]
+RECALLS = {"indoor": ["synthetic_val_rmse_recall", "3DMatch_RR", "3DMatch_rmse_recall", "3DLoMatch_RR",
+                      "3DLoMatch_rmse_recall"],
+           "outdoor": ["synthetic_val_RR", "KITTI_RR"]}
+# Before the names were fixed, the RMSE recall of the indoor lists was stored as "*_RR".
+OLD_NAMES = {"indoor": {"synthetic_val_RR": "synthetic_val_rmse_recall", "3DMatch_RR": "3DMatch_rmse_recall",
+                        "3DLoMatch_RR": "3DLoMatch_rmse_recall"}, "outdoor": {}}
+LABELS = {"indoor": {"RR": "RR (gt.info)", "rmse_recall": "RMSE recall (RMSE < 0.2 m)"},
+          "outdoor": {"RR": "RR (RRE < 5°, RTE < 2 m)"}}
+
+
+def columns(kind: str) -> list[str]:
+    return ["step", *LOSSES, *RECALLS[kind], "seconds"]
+
+
+def read_table(path: Path, kind: str) -> dict[int, dict]:
+    """Rows of an existing ``curves.csv`` by step, columns under their current names."""
+    with open(path) as f:
+        reader = csv.DictReader(f)
+        old = "3DMatch_rmse_recall" not in (reader.fieldnames or []) and "synthetic_val_rmse_recall" not in (
+            reader.fieldnames or [])
+        rename = OLD_NAMES[kind] if old else {}
+        return {int(r["step"]): {rename.get(k, k): v for k, v in r.items() if rename.get(k, k) in columns(kind)}
+                for r in reader}
+
+
+def label(key: str, kind: str) -> str:
+    """Legend text of a recall column: which pairs, which criterion."""
+    metric = "RR" if key.endswith("_RR") else "rmse_recall"
+    return f"{key[: -len(metric) - 1].replace('_', ' ')}: {LABELS[kind][metric]}"
 
 
 def snapshot_step(path: Path) -> int:
@@ -78,16 +111,34 @@ def main() -> None:
     p.add_argument("--val-pairs", type=int, default=12)
     p.add_argument("--cache", type=Path, default=Path("runs/cache"), help="synthetic pair cache root")
     p.add_argument("--every", type=int, default=1, help="evaluate every k-th snapshot (the last always)")
+    p.add_argument("--replot", action="store_true", help="only rewrite curves.csv (current column names) and "
+                   "redraw curves.png; evaluate nothing")
     args = p.parse_args()
 
     args.out.mkdir(parents=True, exist_ok=True)
     table = args.out / "curves.csv"
-    done = {}
-    if table.is_file():
-        with open(table) as f:
-            done = {int(r["step"]): r for r in csv.DictReader(f)}
+    done = read_table(table, args.kind) if table.is_file() else {}
     runs = [parse_run(r) for r in args.runs]
     history = train_history(runs)
+    if not args.replot:
+        evaluate_snapshots(args, runs, history, done)
+    write_table(table, [done[s] for s in sorted(done)], args.kind)
+    plot(history, [done[s] for s in sorted(done)], args.out / "curves.png", args.kind)
+    print(f"wrote {table} and {args.out / 'curves.png'}")
+
+
+def write_table(table: Path, rows: list[dict], kind: str) -> None:
+    tmp = table.with_suffix(".csv.tmp")
+    with open(tmp, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=columns(kind), restval="")
+        w.writeheader()
+        w.writerows(rows)
+    tmp.replace(table)
+
+
+def evaluate_snapshots(args: argparse.Namespace, runs: list[tuple[Path, int]], history: list[dict],
+                       done: dict[int, dict]) -> None:
+    """Evaluate every chosen snapshot not in ``done`` yet; adds its row to ``done``."""
     snaps: dict[int, Path] = {}
     for run, offset in runs:
         snaps = {k: v for k, v in snaps.items() if k < offset}
@@ -110,26 +161,20 @@ def main() -> None:
             print(f"step {step}: skipped ({why})")
             continue
         row = {"step": step}
-        row.update(zip(COLUMNS[1:4], smoothed_losses(history, step)))
-        row["synthetic_val_RR"] = evaluate(method, val, val_success[1], val_success[2])["RR"]
+        row.update(zip(LOSSES, smoothed_losses(history, step)))
+        val_key = "synthetic_val_RR" if args.kind == "outdoor" else "synthetic_val_rmse_recall"
+        row[val_key] = evaluate(method, val, val_success[1], val_success[2])["RR"]  # no keys: share of successes
         for name, pairs in real.items():
-            row[f"{name}_RR"] = evaluate(method, pairs, SETTINGS[name][1], SETTINGS[name][2])["RR"]
+            scores = evaluate(method, pairs, SETTINGS[name][1], SETTINGS[name][2], name)
+            row[f"{name}_RR"] = scores["RR"]
+            if name != "KITTI":
+                row[f"{name}_rmse_recall"] = scores["rmse_recall"]
         row["seconds"] = time.perf_counter() - t0
         done[step] = row
         print("  ".join(f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}" for k, v in row.items()), flush=True)
 
-    rows = [done[s] for s in sorted(done)]
-    tmp = table.with_suffix(".csv.tmp")
-    with open(tmp, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=COLUMNS, restval="")
-        w.writeheader()
-        w.writerows(rows)
-    tmp.replace(table)
-    plot(history, rows, args.out / "curves.png", lists)
-    print(f"wrote {table} and {args.out / 'curves.png'}")
 
-
-def plot(train: list[dict], rows: list[dict], path: Path, lists: list[str]) -> None:
+def plot(train: list[dict], rows: list[dict], path: Path, kind: str) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -146,13 +191,14 @@ def plot(train: list[dict], rows: list[dict], path: Path, lists: list[str]) -> N
     a.set_title("training loss")
     a.legend()
     steps = [int(r["step"]) for r in rows]
-    for key in ["synthetic_val_RR"] + [f"{n}_RR" for n in lists]:
+    for key in RECALLS[kind]:
         vals = [float(r[key]) if r.get(key) not in (None, "") else np.nan for r in rows]
-        b.plot(steps, vals, marker="o", label=key)
+        if np.isfinite(vals).any():
+            b.plot(steps, vals, marker="o", linestyle="-" if key.endswith("_RR") else "--", label=label(key, kind))
     b.set_ylim(-0.02, 1.02)
     b.set_xlabel("step")
-    b.set_title("registration recall per checkpoint")
-    b.legend()
+    b.set_title("recall per checkpoint", fontsize=10)
+    b.legend(fontsize=8)
     fig.tight_layout()
     tmp = path.with_suffix(".tmp.png")
     fig.savefig(tmp, dpi=90)
