@@ -237,12 +237,13 @@ def visualize(
     if output is not None:
         from .visualization.plots import plot_alignment
 
-        typer.echo(str(plot_alignment(ref_pts, src_pts, T, output)))
+        typer.echo(str(plot_alignment(ref_pts, src_pts, T, output, ref_name=ref.name, src_name=src.name)))
     if correspondences is not None:
         from .visualization.plots import plot_correspondences
 
         typer.echo(str(plot_correspondences(ref_pts, src_pts, result.ref_corr_points, result.src_corr_points,
-                                            correspondences, inlier_mask=inliers)))
+                                            correspondences, inlier_mask=inliers, ref_name=ref.name,
+                                            src_name=src.name)))
     if html is not None:
         from .visualization.html import write_html
 
@@ -251,7 +252,7 @@ def visualize(
             kwargs = dict(ref_corr=result.ref_corr_points, src_corr=result.src_corr_points, inlier_mask=inliers,
                           ref_nodes=result.ref_nodes, src_nodes=result.src_nodes,
                           ref_num_salient=result.num_salient[0], src_num_salient=result.num_salient[1])
-        typer.echo(str(write_html(html, ref_pts, src_pts, T, **kwargs)))
+        typer.echo(str(write_html(html, ref_pts, src_pts, T, title=f"{src.name} → {ref.name}", **kwargs)))
     if show:
         from .visualization.viewer import show as show_window
 

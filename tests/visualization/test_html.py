@@ -14,7 +14,7 @@ import pytest
 
 from hybridpoint.errors import HybridPointError, PointCloudError
 from hybridpoint.visualization import plots as P
-from hybridpoint.visualization.html import write_html
+from hybridpoint.visualization.html import SALIENT_NODE_COLOR, figure, scene_layout, write_html
 from tests.visualization.test_plots import box_surface, count_color, read_png, rigid
 
 pytest.importorskip("plotly", reason="plotly (the [html] extra) is not installed")
@@ -100,6 +100,44 @@ def test_html_is_self_contained_with_all_traces(page):
     assert not list(page.parent.glob(".*.tmp"))
 
 
+def test_opens_on_the_aligned_clouds_only(result):
+    """At first only ref and the moved src are drawn; correspondences and nodes wait in the legend
+    (legendonly), the "before" traces are off; the buttons keep that split; outliers and salient nodes differ."""
+    fig = figure(**result, title="box pair")
+    visible = {tr.name: tr.visible for tr in fig.data}
+    assert visible["ref"] is True and visible["src after"] is True and visible["src before"] is False
+    for name in ("inliers after", "outliers after", "ref salient nodes", "ref non-salient nodes",
+                 "src salient nodes after", "src non-salient nodes after"):
+        assert visible[name] == "legendonly", name
+    assert all(v is False for n, v in visible.items() if n.endswith("before") and n != "src before")
+    after, before = (b.args[0]["visible"] for b in fig.layout.updatemenus[0].buttons)
+    assert after == [visible[tr.name] for tr in fig.data]
+    names = [tr.name for tr in fig.data]
+    assert before[names.index("src before")] is True and before[names.index("outliers before")] == "legendonly"
+    assert before[names.index("src after")] is False and before[names.index("ref")] is True
+    colors = {tr.name: (tr.line.color if tr.mode == "lines" else tr.marker.color) for tr in fig.data}
+    assert colors["outliers after"] == P.OUTLIER_COLOR and colors["ref salient nodes"] == SALIENT_NODE_COLOR
+    assert SALIENT_NODE_COLOR != P.OUTLIER_COLOR
+    assert fig.data[names.index("src after")].opacity < 1 and fig.data[names.index("ref")].opacity == 1
+
+
+def test_camera_fitted_to_the_scene():
+    """Equal aspect (ratios of the data extents); a flat street is looked at from above, a room obliquely; the
+    eye backs off with the scene box's size."""
+    street = np.random.default_rng(0).uniform([-80, -70, 0], [80, 70, 6], (500, 3))
+    room = np.random.default_rng(0).uniform([0, 0, 0], [3, 2.5, 4], (500, 3))
+    flat, box = scene_layout([street]), scene_layout([room])
+    ratio = flat["aspectratio"]
+    assert max(ratio.values()) == 1.0 and ratio["y"] == pytest.approx(140 / 160, rel=0.05)
+    assert ratio["z"] == pytest.approx(6 / 160, rel=0.1)
+    eye = np.array([flat["camera"]["eye"][k] for k in "xyz"])
+    assert eye[2] > 2 * abs(eye[1]) and eye[0] == 0  # from above
+    eye_box = np.array([box["camera"]["eye"][k] for k in "xyz"])
+    assert eye_box[2] < max(abs(eye_box[0]), abs(eye_box[1]))  # oblique
+    assert np.linalg.norm(eye) < np.linalg.norm(eye_box) + 0.2  # no farther for the flat box
+    assert box["aspectmode"] == flat["aspectmode"] == "manual"
+
+
 def test_html_subsamples_and_rounds(tmp_path):
     big = np.random.default_rng(0).normal(size=(200_000, 3))
     small_path, big_path = tmp_path / "small.html", tmp_path / "big.html"
@@ -146,11 +184,12 @@ def test_error_probe_catches_page_errors(tmp_path):
 def test_html_renders_in_headless_chromium(page, tmp_path):
     img, stderr, seconds = render(page, tmp_path)
     assert page_errors(stderr) == [], page_errors(stderr)
-    # The default view is "after": ref (gold) and src mapped by T (blue) must both be drawn by WebGL. Only the
-    # plot area left of the legend (x < 760 px at 1000 px width) is counted, so legend markers (~90 px each)
-    # cannot satisfy the check; a rendered cloud gives ~6000 px each, a blank WebGL canvas 0.
-    plot = img[:, :760]
-    assert count_color(plot, P.REF_COLOR) > 1000, "ref cloud not visible in the browser"
-    assert count_color(plot, P.SRC_COLOR) > 1000, "src cloud not visible in the browser"
-    assert count_color(plot, P.OUTLIER_COLOR) > 500, "outlier lines not visible"  # (inliers are ~0 long here)
+    # The page opens on "after": ref (gold) and src mapped by T (blue, semi-transparent) drawn by WebGL, the
+    # correspondences off. Only the plot area left of the legend (x < 760 px at 1000 px width) is counted, so
+    # legend markers (~90 px each) cannot satisfy the check; a rendered cloud gives thousands of pixels.
+    plot = img[:, :760].astype(float)
+    red, green, blue = plot[..., 0], plot[..., 1], plot[..., 2]
+    assert count_color(plot, P.REF_COLOR, tol=40) > 1000, "ref cloud not visible in the browser"
+    assert ((blue > red + 60) & (blue > green + 30)).sum() > 1000, "src cloud not visible in the browser"
+    assert count_color(plot, P.OUTLIER_COLOR, tol=40) < 100, "outlier lines are on at first"
     print(f"headless chromium render: {seconds:.1f} s")

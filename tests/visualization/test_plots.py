@@ -71,27 +71,120 @@ def assert_valid_png(path: Path, returned: Path) -> np.ndarray:
     return read_png(path)
 
 
+WHITE = "#ffffff"
+
+
+def blend(top: str, bottom: str, alpha: float) -> str:
+    """The colour of ``top`` drawn with ``alpha`` over ``bottom``, as hex."""
+    mixed = alpha * rgb(top) + (1 - alpha) * rgb(bottom)
+    return "#" + "".join(f"{int(round(v)):02x}" for v in mixed)
+
+
+def src_pixels(img: np.ndarray) -> int:
+    """Pixels of the semi-transparent src: over white, or over the ref drawn under it."""
+    return count_color(img, blend(P.SRC_COLOR, WHITE, P.SRC_ALPHA)) + count_color(
+        img, blend(P.SRC_COLOR, P.REF_COLOR, P.SRC_ALPHA))
+
+
+def flat_scene(n: int = 3000, seed: int = 0) -> np.ndarray:
+    """(n, 3) points of a 100 m x 50 m x 3 m "street": ground plus two long walls."""
+    rng = np.random.default_rng(seed)
+    p = rng.uniform([-50, -25, 0], [50, 25, 3], (n, 3))
+    p[: n // 2, 2] = 0.0
+    p[n // 2 :, 1] = np.where(rng.random(n - n // 2) < 0.5, -25.0, 25.0)
+    return p
+
+
 def test_alignment_shows_both_clouds(tmp_path, pair):
     ref, src, T = pair
     out = tmp_path / "sub" / "align.png"  # parent folder is created
     img = assert_valid_png(out, P.plot_alignment(ref, src, T, out, title="box", gt_transform=T))
     assert img.shape[1] > 2 * img.shape[0]  # three panels side by side
     assert count_color(img, P.REF_COLOR) > 50
-    assert count_color(img, P.SRC_COLOR) > 50
+    assert src_pixels(img) > 50
     assert count_color(img, P.OUTLIER_COLOR) == 0  # the detector is not trivially true: red is not drawn
 
 
-def test_alignment_after_panel_applies_transform(tmp_path, pair):
-    """ref == T(src) exactly and src is drawn over ref with the same markers: in the "after" panel src hides
-    every ref pixel when T is applied in the right direction, but not with the identity or with T^-1."""
+@pytest.mark.parametrize("scene", ["box", "flat"])
+def test_alignment_after_panel_applies_transform(tmp_path, pair, scene):
+    """ref == T(src) exactly and the semi-transparent src is drawn over the opaque ref with the same markers: in
+    the "after" panel src covers every ref pixel (no pure gold left, the blend everywhere) when T is applied in
+    the right direction, and ref is under src; with the identity or T^-1 pure gold shows. In 3D (box) and in the
+    top-down view (flat street)."""
     ref, src, T = pair
+    if scene == "flat":
+        ref = flat_scene()
+        src = (ref - T[:3, 3]) @ T[:3, :3]
+        assert P.is_flat([ref]) and not P.is_flat([pair[0]])
+    over_ref = blend(P.SRC_COLOR, P.REF_COLOR, P.SRC_ALPHA)
     for estimate, hidden in ((T, True), (np.eye(4), False), (np.linalg.inv(T), False)):
         img = read_png(P.plot_alignment(ref, src, estimate, tmp_path / "a.png"))
         half = img.shape[1] // 2  # two panels: [before | after]
         assert count_color(img[:, :half], P.REF_COLOR) > 500
-        assert count_color(img[:, half:], P.SRC_COLOR) > 500
+        assert src_pixels(img[:, half:]) > 500
         gold_after = count_color(img[:, half:], P.REF_COLOR)
         assert (gold_after == 0) if hidden else (gold_after > 500), (estimate, gold_after)
+        if hidden:  # src drawn over ref: the blend, not pure src on ref or ref on src
+            assert count_color(img[:, half:], over_ref) > 500
+
+
+def test_top_down_view_has_equal_aspect(tmp_path, monkeypatch):
+    """The flat 100 m x 50 m scene is drawn from above on 2D axes whose box is twice as wide as high."""
+    figures = _captured_figures(monkeypatch)
+    P.plot_alignment(flat_scene(), flat_scene(), np.eye(4), tmp_path / "a.png")
+    fig = figures[0]
+    fig.canvas.draw()
+    for ax in fig.axes:
+        assert ax.name != "3d" and ax.get_aspect() == 1.0
+        box = ax.get_window_extent()
+        (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
+        assert (box.width / box.height) == pytest.approx((x1 - x0) / (y1 - y0), rel=0.02)
+        assert (x1 - x0) / (y1 - y0) == pytest.approx(2.0, rel=0.05)
+
+
+def _captured_figures(monkeypatch) -> list:
+    figures = []
+    real_save = P._save
+
+    def save(fig, path):
+        figures.append(fig)
+        return real_save(fig, path)
+
+    monkeypatch.setattr(P, "_save", save)
+    return figures
+
+
+def _titles(fig) -> list[str]:
+    titles = [fig._suptitle.get_text()] if fig._suptitle is not None else []
+    return titles + [ax.get_title() for ax in fig.axes if ax.get_title()]
+
+
+@pytest.mark.parametrize("scene", ["box", "flat"])
+def test_titles_name_the_files_and_are_not_clipped(tmp_path, pair, monkeypatch, scene):
+    ref, src, T = pair
+    if scene == "flat":
+        ref, src = flat_scene(), flat_scene(seed=1)
+    figures = _captured_figures(monkeypatch)
+    names = dict(ref_name="scan_ref.ply", src_name="scan_src.ply")
+    paths = [P.plot_alignment(ref, src, T, tmp_path / "a.png", **names),
+             P.plot_correspondences(ref, src, ref[:50], src[:50], tmp_path / "c.png", **names),
+             P.plot_nodes(ref, ref[:40], 10, tmp_path / "n.png", title="scan_ref.ply")]
+    alignment, corr, nodes = (_titles(f) for f in figures)
+    assert alignment[0] == "scan_src.ply → scan_ref.ply"
+    assert "scan_src.ply → scan_ref.ply" in corr[0] and corr[0].startswith("correspondences")
+    assert nodes[0].startswith("scan_ref.ply: 10 salient + 30 non-salient nodes")
+    legend = [t.get_text() for t in figures[0].axes[0].get_legend().get_texts()]
+    assert legend == ["ref: scan_ref.ply", "src: scan_src.ply"]
+    for fig, path in zip(figures, paths):
+        fig.canvas.draw()
+        renderer = fig.canvas.get_renderer()
+        height = fig.bbox.height
+        for text in [fig._suptitle] + [ax.title for ax in fig.axes]:
+            if text is not None and text.get_text():
+                box = text.get_window_extent(renderer)
+                assert box.y1 <= height and box.y0 >= 0, (path.name, text.get_text(), box, height)
+        img = read_png(path)
+        assert img[:2].min() > 250, f"{path.name}: something is cut at the top edge"
 
 
 def test_correspondences_inliers_green_outliers_red(tmp_path, pair):

@@ -6,6 +6,11 @@ no GUI backend is needed and no global matplotlib state changes for other users 
 Conventions: clouds are ``(N, 3)`` float arrays; ``transform`` / ``T_ref_src`` is a ``(4, 4)`` matrix that maps
 src into ref (``ref ≈ R @ src + t``). Large clouds (20k–1M points) are drawn from a seeded random subset of at
 most ``max_points`` points per cloud (default 20 000), so the same inputs always give the same picture.
+
+Layout: ref (gold, opaque) is drawn first and src (blue, :data:`SRC_ALPHA`) over it, so overlap reads as a mixed
+colour and a misfit as pure gold or pale blue; equal aspect on every axis; a scene much wider than tall (a street:
+height < :data:`FLAT_RATIO` × the horizontal extent) is drawn top-down in 2D instead of in a 3D box whose height
+would collapse. Titles name the files when names are given.
 """
 
 from __future__ import annotations
@@ -33,6 +38,8 @@ OUTLIER_COLOR = "#e00000"
 SALIENT_COLOR = "#e00000"
 NON_SALIENT_COLOR = "#1f5fd0"
 CLOUD_GREY = "#c8c8c8"
+SRC_ALPHA = 0.55  # src over ref: overlap shows as a blend, ref stays visible where src is missing
+FLAT_RATIO = 0.2  # height / horizontal extent below which a scene is drawn top-down
 MAX_POINTS = 20_000
 MAX_LINES = 300
 DPI = 120
@@ -133,26 +140,91 @@ def _save(fig: Figure, path: PathLike) -> Path:
     return write_output(path, lambda f: fig.savefig(f, format="png", dpi=DPI))
 
 
-# ----------------------------------------------------------------------------- 3D axes
-def _setup_axes(ax, clouds: Sequence[np.ndarray], title: str, elev: float, azim: float, zoom: float = 1.0) -> None:
-    """Equal aspect from the joint data range (a flat extent is floored at 1 % of the largest)."""
+# ----------------------------------------------------------------------------- axes
+def is_flat(clouds: Sequence[np.ndarray], ratio: float = FLAT_RATIO) -> bool:
+    """True when the joint extent's height (z) is below ``ratio`` × its larger horizontal (x, y) extent."""
+    allp = np.concatenate([c for c in clouds if c.size], axis=0)
+    span = allp.max(axis=0) - allp.min(axis=0)
+    return bool(span[2] < ratio * max(span[0], span[1]))
+
+
+def _names_title(src_name: str | None, ref_name: str | None) -> str | None:
+    if src_name and ref_name:
+        return f"{src_name} → {ref_name}"
+    return src_name or ref_name
+
+
+def _label(role: str, name: str | None) -> str:
+    return f"{role}: {name}" if name else role
+
+
+def _add_axes(fig: Figure, rows: int, cols: int, index: int, flat: bool):
+    if flat:
+        return fig.add_subplot(rows, cols, index)
+    ax = fig.add_subplot(rows, cols, index, projection="3d")
+    ax.computed_zorder = False  # draw in call order (ref first, src over it), not by mean depth per collection
+    return ax
+
+
+def _setup_axes(ax, clouds: Sequence[np.ndarray], title: str, elev: float, azim: float, zoom: float = 0.9) -> None:
+    """Equal aspect from the joint data range; 2D axes (top-down, x / y in metres) or a 3D box.
+
+    In 3D a thin extent is floored at 5 % of the largest, and an axis much shorter than the others gets only
+    its end ticks, so its labels cannot overprint.
+    """
     allp = np.concatenate([c for c in clouds if c.size], axis=0)
     lo, hi = allp.min(axis=0), allp.max(axis=0)
-    span = np.maximum(hi - lo, 1e-2 * max(float((hi - lo).max()), 1e-9))
+    ax.set_title(title, fontsize=10)
+    ax.tick_params(labelsize=7)
+    if ax.name != "3d":
+        pad = 0.03 * max(float((hi - lo)[:2].max()), 1e-9)
+        ax.set_xlim(lo[0] - pad, hi[0] + pad)
+        ax.set_ylim(lo[1] - pad, hi[1] + pad)
+        ax.set_aspect("equal", adjustable="box")
+        ax.set_xlabel("x (m)", fontsize=8)
+        ax.set_ylabel("y (m)", fontsize=8)
+        ax.grid(alpha=0.25, linewidth=0.5)
+        return
+    from matplotlib.ticker import MaxNLocator
+
+    span = np.maximum(hi - lo, 5e-2 * max(float((hi - lo).max()), 1e-9))
     mid = (lo + hi) / 2
     ax.set_xlim(mid[0] - span[0] / 2, mid[0] + span[0] / 2)
     ax.set_ylim(mid[1] - span[1] / 2, mid[1] + span[1] / 2)
     ax.set_zlim(mid[2] - span[2] / 2, mid[2] + span[2] / 2)
     ax.set_box_aspect(tuple(span), zoom=zoom)
+    for axis, extent in zip((ax.xaxis, ax.yaxis, ax.zaxis), span):
+        axis.set_major_locator(MaxNLocator(nbins=2 if extent < 0.25 * span.max() else 5))
     ax.view_init(elev=elev, azim=azim)
-    ax.set_title(title)
-    ax.tick_params(labelsize=6)
 
 
-def _scatter(ax, pts: np.ndarray, color: str, label: str, size: float) -> None:
+def _scatter(ax, pts: np.ndarray, color: str, label: str, size: float, alpha: float = 1.0, zorder: int = 1) -> None:
     # depthshade off and linewidths 0: every marker is drawn in exactly its colour (tests rely on that)
-    ax.scatter(pts[:, 0], pts[:, 1], pts[:, 2], s=size, c=color, marker="o", linewidths=0,
-               depthshade=False, label=label)
+    if ax.name == "3d":
+        ax.scatter(pts[:, 0], pts[:, 1], pts[:, 2], s=size, c=color, marker="o", linewidths=0, alpha=alpha,
+                   depthshade=False, label=label, zorder=zorder)
+    else:
+        ax.scatter(pts[:, 0], pts[:, 1], s=size, c=color, marker="o", linewidths=0, alpha=alpha, label=label,
+                   zorder=zorder)
+
+
+def _legend(ax, handles=None, **kwargs) -> None:
+    legend = ax.legend(handles=handles, loc="upper left", fontsize=8, markerscale=kwargs.pop("markerscale", 6),
+                       framealpha=0.9, **kwargs)
+    for handle in legend.legend_handles:
+        if hasattr(handle, "set_alpha"):
+            handle.set_alpha(1.0)  # the legend shows each colour itself, not its blend with the background
+
+
+def _finish(fig: Figure, title: str | None, flat: bool) -> None:
+    """Room for the figure title and the panel titles (tight_layout clips titles of 3D axes)."""
+    if title:
+        fig.suptitle(title, fontsize=12, y=0.985)
+    top = 0.86 if title else 0.93
+    if flat:
+        fig.subplots_adjust(left=0.07, right=0.98, bottom=0.1, top=top, wspace=0.2)
+    else:
+        fig.subplots_adjust(left=0.01, right=0.97, bottom=0.07, top=top, wspace=0.08)
 
 
 def plot_alignment(
@@ -163,39 +235,45 @@ def plot_alignment(
     title: str | None = None,
     gt_transform: object | None = None,
     *,
+    ref_name: str | None = None,
+    src_name: str | None = None,
     max_points: int = MAX_POINTS,
-    marker_size: float = 1.0,
+    marker_size: float | None = None,
     elev: float = 30.0,
     azim: float = -60.0,
+    top_down: bool | None = None,
 ) -> Path:
-    """Write a PNG with a "before" (raw) and an "after" (src mapped by ``transform``) 3D panel.
+    """Write a PNG with a "before" (raw) and an "after" (src mapped by ``transform``) panel.
 
     Args:
-        ref: ``(N, 3)`` reference cloud, drawn in :data:`REF_COLOR`.
-        src: ``(M, 3)`` source cloud, drawn in :data:`SRC_COLOR`.
+        ref: ``(N, 3)`` reference cloud, drawn first in :data:`REF_COLOR`.
+        src: ``(M, 3)`` source cloud, drawn over it in :data:`SRC_COLOR` with :data:`SRC_ALPHA`.
         transform: ``(4, 4)`` estimated ``T_ref_src``.
         path: output PNG (written atomically; parent folders are created).
-        title: figure title.
+        title: figure title (default: ``"src_name → ref_name"`` when the names are given).
         gt_transform: optional ``(4, 4)`` ground truth; adds a third "ground truth" panel.
+        ref_name, src_name: file names for the title and the legend.
         max_points: each cloud is drawn from a seeded random subset of at most this many points.
+        top_down: 2D view from above; default: when the scene is flat (:func:`is_flat`).
     Returns the written path.
     """
     r = subsample(as_points(ref, "ref"), max_points)
     s = subsample(as_points(src, "src"), max_points)
-    panels = [("before", s), ("after", apply_transform(as_transform(transform), s))]
+    panels = [("before", s), ("after: src moved by the transform", apply_transform(as_transform(transform), s))]
     if gt_transform is not None:
         panels.append(("ground truth", apply_transform(as_transform(gt_transform, "gt_transform"), s)))
-    fig = Figure(figsize=(5.0 * len(panels), 5.0))
+    flat = is_flat([r, panels[1][1]]) if top_down is None else bool(top_down)
+    size = marker_size if marker_size is not None else (1.5 if flat else 1.0)
+    title = title or _names_title(src_name, ref_name)
+    fig = Figure(figsize=(5.5 * len(panels), 5.6 if flat else 5.4))
     for i, (name, s_shown) in enumerate(panels):
-        ax = fig.add_subplot(1, len(panels), i + 1, projection="3d")
-        _scatter(ax, r, REF_COLOR, "ref", marker_size)
-        _scatter(ax, s_shown, SRC_COLOR, "src", marker_size)
-        _setup_axes(ax, [r, s_shown], name, elev, azim)
+        ax = _add_axes(fig, 1, len(panels), i + 1, flat)
+        _scatter(ax, r, REF_COLOR, _label("ref", ref_name), size, zorder=1)
+        _scatter(ax, s_shown, SRC_COLOR, _label("src", src_name), size, alpha=SRC_ALPHA, zorder=2)
+        _setup_axes(ax, [r, s_shown], name + (" (top view)" if flat else ""), elev, azim)
         if i == 0:
-            ax.legend(loc="upper left", fontsize=8, markerscale=6)
-    if title:
-        fig.suptitle(title)
-    fig.tight_layout(rect=(0, 0, 1, 0.94 if title else 1))
+            _legend(ax)
+    _finish(fig, title, flat)
     return _save(fig, path)
 
 
@@ -210,11 +288,14 @@ def plot_correspondences(
     offset: float | Sequence[float] | None = None,
     *,
     title: str | None = None,
+    ref_name: str | None = None,
+    src_name: str | None = None,
     max_points: int = MAX_POINTS,
     max_lines: int = MAX_LINES,
     marker_size: float = 1.0,
     elev: float = 25.0,
     azim: float = -90.0,
+    top_down: bool | None = None,
 ) -> Path:
     """Write a PNG of the two clouds side by side with lines between correspondences (paper Fig. 1 style).
 
@@ -226,10 +307,14 @@ def plot_correspondences(
             both clouds have the same orientation.
         offset: translation added to (the mapped) src for display: a scalar shift along x or a ``(3,)`` vector.
             Default: src's bounding-box centre is put at ref's plus 1.2 × the larger x-extent along x.
-        The default view (``azim=-90``) looks perpendicular to x, so the two clouds appear side by side.
+        title: figure title (default: ``"correspondences: src_name → ref_name"``).
+        The default 3D view (``azim=-90``) looks perpendicular to x, so the two clouds appear side by side; a
+        flat scene (``top_down``, default :func:`is_flat`) is drawn from above.
         max_lines: at most this many lines are drawn, inliers and outliers subsampled in proportion.
     The legend gives the full counts and inlier ratio (not the drawn ones). Returns the written path.
     """
+    from matplotlib.collections import LineCollection
+
     r = as_points(ref, "ref")
     s = as_points(src, "src")
     rc, sc, mask = correspondence_arrays(ref_corr, src_corr, inlier_mask)
@@ -239,11 +324,14 @@ def plot_correspondences(
     r, s = subsample(r, max_points), subsample(s, max_points)
     shift = _display_offset(r, s, offset)
     s, sc = s + shift, sc + shift
+    flat = is_flat([r, s]) if top_down is None else bool(top_down)
+    names = _names_title(src_name, ref_name)
+    heading = title or ("correspondences" + (f": {names}" if names else ""))
 
-    fig = Figure(figsize=(10.0, 5.5))
-    ax = fig.add_subplot(1, 1, 1, projection="3d")
-    _scatter(ax, r, REF_COLOR, f"ref ({len(r)} pts drawn)", marker_size)
-    _scatter(ax, s, SRC_COLOR, f"src ({len(s)} pts drawn)", marker_size)
+    fig = Figure(figsize=(10.0, 5.0 if flat else 5.5))
+    ax = _add_axes(fig, 1, 1, 1, flat)
+    _scatter(ax, r, REF_COLOR, f"{_label('ref', ref_name)} ({len(r)} pts drawn)", marker_size)
+    _scatter(ax, s, SRC_COLOR, f"{_label('src', src_name)} ({len(s)} pts drawn)", marker_size)
     keep = subsample_lines(mask if mask is not None else np.ones(len(rc), bool), max_lines)
     if mask is not None:
         keep = keep[np.argsort(mask[keep], kind="stable")]  # outliers first, so inliers are drawn on top
@@ -260,11 +348,14 @@ def plot_correspondences(
                     Line2D([], [], color=OUTLIER_COLOR, label=f"outliers: {len(mask) - n_in}"),
                     Line2D([], [], linestyle="none", label=f"inlier ratio: {ratio:.1%}")]
     if len(keep):
-        ax.add_collection3d(Line3DCollection(segments, colors=list(colors), linewidths=0.8))
-    _setup_axes(ax, [r, s, rc, sc], title or "correspondences", elev, azim, zoom=1.25)
+        if flat:
+            ax.add_collection(LineCollection(segments[:, :, :2], colors=list(colors), linewidths=0.6, zorder=3))
+        else:
+            ax.add_collection3d(Line3DCollection(segments, colors=list(colors), linewidths=0.8))
+    _setup_axes(ax, [r, s, rc, sc], heading + (" (top view)" if flat else ""), elev, azim, zoom=1.25)
     point_handles, _ = ax.get_legend_handles_labels()
-    ax.legend(handles=point_handles + handles, loc="upper left", fontsize=8, markerscale=6)
-    fig.tight_layout()
+    _legend(ax, handles=point_handles + handles)
+    _finish(fig, None, flat)
     return _save(fig, path)
 
 
@@ -293,9 +384,10 @@ def plot_nodes(
     *,
     max_points: int = MAX_POINTS,
     marker_size: float = 1.0,
-    node_size: float = 12.0,
+    node_size: float | None = None,
     elev: float = 30.0,
     azim: float = -60.0,
+    top_down: bool | None = None,
 ) -> Path:
     """Write a PNG of a cloud (light grey) with its hybrid nodes (paper Fig. 3 style).
 
@@ -304,18 +396,25 @@ def plot_nodes(
         nodes: ``(M, 3)`` nodes ordered ``[salient..., non-salient...]`` (the reference's order).
         num_salient: how many leading nodes are salient (``ref_length_iss`` / ``src_length_iss``);
             salient nodes are drawn in :data:`SALIENT_COLOR` (red), the others in :data:`NON_SALIENT_COLOR` (blue).
+        title: the cloud's file name, say; the node counts are added to it.
+        node_size: marker area; default 12, smaller for thousands of nodes so they do not bury the cloud.
+        top_down: 2D view from above; default: when the cloud is flat (:func:`is_flat`).
     Returns the written path.
     """
     p = subsample(as_points(points, "points"), max_points)
     salient, other = split_nodes(nodes, num_salient, "nodes")
-    fig = Figure(figsize=(6.5, 6.0))
-    ax = fig.add_subplot(1, 1, 1, projection="3d")
-    _scatter(ax, p, CLOUD_GREY, f"points ({len(p)} drawn)", marker_size)
-    _scatter(ax, salient, SALIENT_COLOR, f"salient nodes: {len(salient)}", node_size)
-    _scatter(ax, other, NON_SALIENT_COLOR, f"non-salient nodes: {len(other)}", node_size)
-    _setup_axes(ax, [p, salient, other], title or "hybrid nodes", elev, azim)
-    ax.legend(loc="upper left", fontsize=8)
-    fig.tight_layout()
+    flat = is_flat([p]) if top_down is None else bool(top_down)
+    n = len(salient) + len(other)
+    size = node_size if node_size is not None else (12.0 if n <= 500 else 4.0 if n <= 3000 else 1.5)
+    heading = f"{title or 'hybrid nodes'}: {len(salient)} salient + {len(other)} non-salient nodes"
+    fig = Figure(figsize=(8.0, 6.0) if flat else (6.5, 6.2))
+    ax = _add_axes(fig, 1, 1, 1, flat)
+    _scatter(ax, p, CLOUD_GREY, f"points ({len(p)} drawn)", marker_size, zorder=1)
+    _scatter(ax, other, NON_SALIENT_COLOR, f"non-salient nodes: {len(other)}", size, zorder=2)
+    _scatter(ax, salient, SALIENT_COLOR, f"salient nodes: {len(salient)}", size, zorder=3)
+    _setup_axes(ax, [p, salient, other], heading + (" (top view)" if flat else ""), elev, azim)
+    _legend(ax, markerscale=max(1.0, 6 / np.sqrt(size)))
+    _finish(fig, None, flat)
     return _save(fig, path)
 
 
