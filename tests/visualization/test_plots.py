@@ -129,7 +129,7 @@ def test_alignment_after_panel_applies_transform(tmp_path, pair, scene):
 
 
 def test_top_down_view_has_equal_aspect(tmp_path, monkeypatch):
-    """The flat 100 m x 50 m scene is drawn from above on 2D axes whose box is twice as wide as high."""
+    """The flat 100 m x 50 m scene is drawn from above on 2D axes whose box has the data's width / height."""
     figures = _captured_figures(monkeypatch)
     P.plot_alignment(flat_scene(), flat_scene(), np.eye(4), tmp_path / "a.png")
     fig = figures[0]
@@ -139,7 +139,7 @@ def test_top_down_view_has_equal_aspect(tmp_path, monkeypatch):
         box = ax.get_window_extent()
         (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
         assert (box.width / box.height) == pytest.approx((x1 - x0) / (y1 - y0), rel=0.02)
-        assert (x1 - x0) / (y1 - y0) == pytest.approx(2.0, rel=0.05)
+        assert (x1 - x0) / (y1 - y0) == pytest.approx(106 / 56, rel=0.02)  # 100 x 50 m plus 3 m margins
 
 
 def _captured_figures(monkeypatch) -> list:
