@@ -197,7 +197,8 @@ def test_correspondences_inliers_green_outliers_red(tmp_path, pair):
     out = tmp_path / "corr.png"
     img = assert_valid_png(out, P.plot_correspondences(ref, src, ref[idx], src_corr, out, inlier_mask=mask,
                                                        transform=T))
-    assert count_color(img, P.REF_COLOR) > 300 and count_color(img, P.SRC_COLOR) > 300
+    # 200: the 400 lines drawn over the clouds hide part of them (a cloud not drawn gives 0)
+    assert count_color(img, P.REF_COLOR) > 200 and count_color(img, P.SRC_COLOR) > 200
     assert count_color(img, P.INLIER_COLOR) > 300 and count_color(img, P.OUTLIER_COLOR) > 300
 
     only_inliers = read_png(P.plot_correspondences(ref, src, ref[idx], src[idx], tmp_path / "in.png",

@@ -292,7 +292,7 @@ def plot_correspondences(
     src_name: str | None = None,
     max_points: int = MAX_POINTS,
     max_lines: int = MAX_LINES,
-    marker_size: float = 1.0,
+    marker_size: float = 1.5,
     elev: float = 25.0,
     azim: float = -90.0,
     top_down: bool | None = None,
@@ -413,7 +413,7 @@ def plot_nodes(
     _scatter(ax, other, NON_SALIENT_COLOR, f"non-salient nodes: {len(other)}", size, zorder=2)
     _scatter(ax, salient, SALIENT_COLOR, f"salient nodes: {len(salient)}", size, zorder=3)
     _setup_axes(ax, [p, salient, other], heading + (" (top view)" if flat else ""), elev, azim)
-    _legend(ax, markerscale=max(1.0, 6 / np.sqrt(size)))
+    _legend(ax, markerscale=1.0 if size >= 4 else 6 / np.sqrt(size))  # tiny markers: readable legend handles
     _finish(fig, None, flat)
     return _save(fig, path)
 
