@@ -21,7 +21,6 @@ The baselines need Open3D: pip install open3d-cpu (and apt-get install libusb-1.
 from __future__ import annotations
 
 import argparse
-import pickle
 import time
 from pathlib import Path
 from typing import Callable, NamedTuple
@@ -33,6 +32,7 @@ from hybridpoint.data.grid import grid_subsample
 from hybridpoint.data.io import read_points
 from hybridpoint.evaluation.logs import evaluate_poses
 from hybridpoint.registration import metrics as M
+from hybridpoint.utils.unpickle import load_pickle
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 # list -> (FPFH voxel, IR radius of the correspondences, per-pair success test on (T_gt, T_est, src points):
@@ -74,8 +74,7 @@ def load_pairs(name: str, max_pairs: int | None) -> list[Pair]:
             pairs.append(Pair(read_points(root / f"{int(row[1]):06d}.bin"), ref, row[2:].reshape(4, 4)))
     else:
         root = DATA / "3dmatch_mini"
-        with open(root / "metadata" / f"{name}.pkl", "rb") as f:
-            entries = pickle.load(f)
+        entries = load_pickle(root / "metadata" / f"{name}.pkl")
         for e in entries[:max_pairs]:
             T = np.eye(4)
             T[:3, :3], T[:3, 3] = e["rotation"], e["translation"]

@@ -117,8 +117,9 @@ def _read_npz(path: Path) -> np.ndarray:
 def _read_pth(path: Path) -> np.ndarray:
     import torch
 
-    # The 3DMatch release pickles NumPy arrays, which weights_only=True refuses: only load trusted files.
-    obj = torch.load(path, map_location="cpu", weights_only=False)
+    from ..utils.unpickle import load_torch_array
+
+    obj = load_torch_array(path)  # weights_only=True plus the NumPy array globals: a file cannot run code
     if isinstance(obj, dict):
         if "points" not in obj:
             raise _fail(path, f"dict without a 'points' key (keys: {', '.join(map(str, list(obj)[:8]))})")
@@ -548,7 +549,8 @@ def write_transform(path: PathLike, T: Any, extra: dict[str, Any] | None = None)
     """Atomically write a (4, 4) rigid transform mapping src into ref.
 
     Args:
-        path: ``.txt`` (4 rows of ``%.10f``), ``.npy`` or ``.json`` (``{"transform", "convention", **extra}``).
+        path: ``.txt`` (a ``# T_ref_src: maps src into ref ...`` comment line, then 4 rows of ``%.10f``;
+            ``np.loadtxt`` reads it), ``.npy`` or ``.json`` (``{"transform", "convention", **extra}``).
         T: (4, 4) array-like; must pass the same checks as :func:`read_transform`.
         extra: JSON-serialisable fields added to the ``.json`` document (NumPy values are converted).
     """
@@ -572,7 +574,7 @@ def write_transform(path: PathLike, T: Any, extra: dict[str, Any] | None = None)
                 if ext == ".npy":
                     np.save(f, T)
                 else:
-                    np.savetxt(f, T, fmt="%.10f")
+                    np.savetxt(f, T, fmt="%.10f", header=f"T_ref_src: {TRANSFORM_CONVENTION}")
     except HybridPointError:
         raise
     except Exception as exc:
