@@ -523,12 +523,13 @@ def visualize(
     if output is not None:
         from .visualization.plots import plot_alignment
 
-        typer.echo(str(plot_alignment(ref_pts, src_pts, T, output)))
+        typer.echo(str(plot_alignment(ref_pts, src_pts, T, output, ref_name=ref.name, src_name=src.name)))
     if correspondences is not None:
         from .visualization.plots import plot_correspondences
 
         typer.echo(str(plot_correspondences(ref_pts, src_pts, result.ref_corr_points, result.src_corr_points,
-                                            correspondences, inlier_mask=inliers)))
+                                            correspondences, inlier_mask=inliers, ref_name=ref.name,
+                                            src_name=src.name)))
     if html is not None:
         from .visualization.html import write_html
 
@@ -537,7 +538,7 @@ def visualize(
             kwargs = dict(ref_corr=result.ref_corr_points, src_corr=result.src_corr_points, inlier_mask=inliers,
                           ref_nodes=result.ref_nodes, src_nodes=result.src_nodes,
                           ref_num_salient=result.num_salient[0], src_num_salient=result.num_salient[1])
-        typer.echo(str(write_html(html, ref_pts, src_pts, T, **kwargs)))
+        typer.echo(str(write_html(html, ref_pts, src_pts, T, title=f"{src.name} → {ref.name}", **kwargs)))
     if show:
         from .visualization.viewer import show as show_window
 
@@ -649,21 +650,20 @@ def evaluate_logs(
     gt_dir: Path = typer.Argument(..., help="Benchmark folder with <scene>/gt.log and gt.info."),
     est_dir: Path = typer.Argument(..., help="Folder with <scene>/est.log."),
     rmse_threshold: float = typer.Option(0.2, help="RMSE threshold (m) of the official criterion."),
+    present_only: bool = typer.Option(False, "--present-only", help="Score only the pairs present in the logs "
+                                      "(labelled RR(present); not the benchmark's RR)."),
     as_json: bool = typer.Option(False, "--json", help="Print JSON."),
 ) -> None:
     """Official 3DMatch-style registration recall of est.log files against gt.log / gt.info (no clouds needed).
 
     Example: hybridpoint evaluate-logs benchmarks/3DMatch results/3DMatch --json
     """
-    from .evaluation.logs import evaluate_logs as score
+    from .evaluation.logs import evaluate_logs as score, format_logs_summary, missing_warning
 
-    summary = score(gt_dir, est_dir, rmse_threshold=rmse_threshold)
-    if as_json:
-        typer.echo(json.dumps(summary))
-        return
-    for scene, rec in summary["per_scene"].items():
-        typer.echo(f"{scene:45s} RR {100 * rec['registration_recall']:6.2f} %  ({rec['pairs']} pairs)")
-    typer.echo(f"{'mean over scenes':45s} RR {100 * summary['registration_recall']:6.2f} %")
+    summary = score(gt_dir, est_dir, rmse_threshold=rmse_threshold, present_only=present_only)
+    if missing_warning(summary):
+        typer.echo(f"hybridpoint: warning: {missing_warning(summary)}", err=True)
+    typer.echo(json.dumps(summary) if as_json else format_logs_summary(summary), nl=as_json)
 
 
 # ------------------------------------------------------------------------------------------ training
