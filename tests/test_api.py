@@ -82,7 +82,7 @@ def test_far_from_origin_keeps_precision(kitti_case):
     # outputs are in the input (world) frame
     assert np.abs(result.ref_nodes.mean(0) - (ref + offset).mean(0)).max() < 20.0
     residuals = np.linalg.norm(result.ref_corr_points - result.apply(result.src_corr_points), axis=1)
-    np.testing.assert_allclose(result.fitness, np.mean(residuals < cfg.fine.acceptance_radius))
+    np.testing.assert_allclose(result.inlier_ratio, np.mean(residuals < cfg.fine.acceptance_radius))
 
 
 def test_scale_option(kitti_case):

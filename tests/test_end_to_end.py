@@ -27,7 +27,7 @@ def test_register_from_raw_points(name):
     case = Case(name)
     torch.set_num_threads(2)
     inp, ev = case.npz("input"), case.npz("model_eval")
-    result = hybridpoint.register(inp["src_points"], inp["ref_points"], model_for(case), voxelize=False)
+    result = hybridpoint.register(inp["src_points"], inp["ref_points"], model_for(case), voxelize=False, refine=None)
     np.testing.assert_array_equal(result.ref_nodes.astype(np.float32), ev["ref_points_c"])
     np.testing.assert_array_equal(result.src_nodes.astype(np.float32), ev["src_points_c"])
     if name.startswith("hybridpoint"):

@@ -20,7 +20,7 @@ import torch
 from .config import Config
 from .data.grid import grid_subsample
 from .data.io import as_points
-from .errors import ConfigError, PointCloudError
+from .errors import ConfigError, HybridPointError, PointCloudError
 from .model.checkpoint import load_checkpoint
 from .model.hybridpoint import HybridPoint
 from .registration.procrustes import apply_transform as _apply
@@ -28,22 +28,39 @@ from .registration.procrustes import inverse_transform
 
 # Coordinates beyond this (in metres) lose float32 precision; such clouds are shifted before the model.
 _CENTER_BEYOND = 1e3
+DEFAULT_REFINE = "gicp"  # register's local refinement (None: the model's transform as is)
+_MCD_GRID_FACTOR = 2.0  # the default max_correspondence_distance in model input voxels
 
 
 @dataclass
 class RegistrationResult:
-    """What ``register`` returns. All arrays are NumPy, in the input clouds' own frames.
+    """What ``register`` returns. All arrays are NumPy, in the input clouds' own frames and units.
+
+    Directions: ``transform`` is ``T_ref_src`` (``ref ≈ R @ src + t``). In Open3D's words src is the *source* and
+    ref the *target* (``evaluate_registration(source=src, target=ref, d, transform)``); small_gicp calls the same
+    matrix ``T_target_source`` and takes ``align(target=ref, source=src, ...)``.
 
     Attributes:
-        transform: (4, 4) float64, ``T_ref_src``: ``ref ≈ R @ src + t``.
-        ref_corr_points / src_corr_points: (C, 3) dense correspondences; ``corr_scores`` (C,) their probability.
+        transform: (4, 4) float64 ``T_ref_src``; also ``transformation`` (Open3D's name) and ``T_ref_src``.
+        fitness / inlier_rmse: exactly Open3D's ``evaluate_registration(src, ref, max_correspondence_distance,
+            transform)`` on the clouds as passed in: the share of src points whose nearest ref point is closer
+            than the distance, and the RMSE of those distances (input units).
+        correspondence_set: (K, 2) int64 ``(src index, ref index)`` of those pairs (Open3D's order and meaning).
+        max_correspondence_distance: the distance used (input units).
+        ref_corr_points / src_corr_points: (C, 3) the model's dense correspondences; ``corr_scores`` (C,) their
+            probability.
+        corr_indices: (C, 2) int64 ``(src index, ref index)`` into the input clouds: the input point nearest to
+            each model correspondence point (the same point when the clouds were not voxelised; otherwise the
+            model saw voxel centroids and this is the closest original point).
+        inlier_mask: (C,) bool, model correspondences within the model's acceptance radius under ``transform``;
+            ``inlier_ratio`` their share (what ``fitness`` meant before 0.2).
         ref_nodes / src_nodes: (N, 3) / (M, 3) nodes (salient first, see ``num_salient``).
         node_corr: (P, 2) int64 matched (ref, src) node indices.
         num_salient: (ref, src) number of salient nodes.
         timings: seconds per stage.
-        inlier_mask: (C,) bool, correspondences within the model's acceptance radius under ``transform``.
-        fitness: share of correspondences within the acceptance radius under ``transform``.
-        inlier_rmse: RMSE of those inlier residuals (m).
+        refinement: what the local refinement did (``Refinement.to_dict()``: method, backend, accepted, fitness
+            and RMSE before / after, seconds, message), or None when it did not run. When the refined fit was
+            worse the unrefined transform is kept and ``refinement["accepted"]`` is False.
         success: False when the pipeline could not estimate a transform (see ``message``).
     """
 
@@ -61,6 +78,16 @@ class RegistrationResult:
     inlier_rmse: float = 0.0
     success: bool = True
     message: str = ""
+    inlier_ratio: float = 0.0
+    max_correspondence_distance: float = 0.0
+    correspondence_set: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), dtype=np.int64))
+    corr_indices: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), dtype=np.int64))
+    refinement: dict[str, Any] | None = None
+
+    @property
+    def transformation(self) -> np.ndarray:
+        """Open3D's name for ``transform``."""
+        return self.transform
 
     @property
     def T_ref_src(self) -> np.ndarray:
@@ -71,9 +98,34 @@ class RegistrationResult:
         """The inverse transform: maps ref into src."""
         return invert_transform(self.transform)
 
-    def apply(self, points: np.ndarray) -> np.ndarray:
-        """Map (N, 3) src-frame points into the ref frame."""
+    @property
+    def refined(self) -> bool:
+        """The returned transform is the refined one."""
+        return bool(self.refinement and self.refinement["accepted"])
+
+    def apply(self, points: Any) -> Any:
+        """Map src-frame points into the ref frame: (N, 3) array -> (N, 3) float64 array; an Open3D
+        ``geometry.PointCloud`` or ``t.geometry.PointCloud`` -> a transformed copy of the same type."""
+        if hasattr(points, "transform") and hasattr(points, "clone"):  # open3d.t.geometry.PointCloud
+            import open3d as o3d
+
+            return points.clone().transform(o3d.core.Tensor(self.transform))
+        if hasattr(points, "transform") and hasattr(points, "points"):  # open3d.geometry.PointCloud
+            return type(points)(points).transform(self.transform)
         return apply_transform(points, self.transform)
+
+    def to_open3d(self) -> Any:
+        """An ``open3d.pipelines.registration.RegistrationResult`` with this transformation, fitness, inlier_rmse
+        and correspondence_set."""
+        try:
+            import open3d as o3d
+        except ImportError:
+            raise HybridPointError("to_open3d needs Open3D: pip install open3d (or open3d-cpu)") from None
+        out = o3d.pipelines.registration.RegistrationResult()
+        out.transformation = self.transform
+        out.fitness, out.inlier_rmse = self.fitness, self.inlier_rmse
+        out.correspondence_set = o3d.utility.Vector2iVector(self.correspondence_set.astype(np.int32))
+        return out
 
     def to_dict(self) -> dict[str, Any]:
         """A JSON-friendly summary (no point arrays)."""
@@ -86,6 +138,10 @@ class RegistrationResult:
             "num_salient": list(self.num_salient),
             "fitness": self.fitness,
             "inlier_rmse": self.inlier_rmse,
+            "max_correspondence_distance": self.max_correspondence_distance,
+            "num_correspondence_set": int(len(self.correspondence_set)),
+            "inlier_ratio": self.inlier_ratio,
+            "refinement": self.refinement,
             "success": self.success,
             "message": self.message,
             "timings": self.timings,
@@ -207,7 +263,8 @@ def _check_nodes(node_counts: np.ndarray, cfg: Config) -> None:
 def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: str | torch.device | None = None,
              voxelize: bool | str = "auto", scale: float = 1.0, neighbor_limits: list[int] | None = None,
              num_correspondences: int | None = None, estimator: str = "lgr", ransac_iterations: int = 1000,
-             seed: int | None = 0) -> RegistrationResult:
+             seed: int | None = 0, max_correspondence_distance: float | None = None,
+             refine: str | None = DEFAULT_REFINE) -> RegistrationResult:
     """Register ``src`` onto ``ref``: the rigid transform that maps src into ref.
 
     Args:
@@ -222,16 +279,25 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
         num_correspondences: keep only the N highest-scoring correspondences for the returned set and for
             RANSAC (the paper evaluates with 1000).
         estimator: ``"lgr"`` (default) or ``"ransac"`` over the same correspondences.
+        max_correspondence_distance: Open3D's ``d``, in input units: ``fitness`` / ``inlier_rmse`` /
+            ``correspondence_set`` are ``evaluate_registration(src, ref, d, transform)`` and refinement pairs
+            points closer than it. Default: twice the model's input grid (:func:`default_max_correspondence_distance`:
+            5 cm indoor, 0.6 m outdoor), divided by ``scale``.
+        refine: ``"gicp"`` (default), ``"icp"`` (point-to-plane) or None (the model's transform as is, the reference
+            behaviour): local refinement from the model's transform on the input clouds gridded at the model's
+            input voxel, within ``max_correspondence_distance`` (:func:`hybridpoint.registration.refine.refine`;
+            small_gicp when installed, else NumPy). The refined transform is kept only if its fit is not worse.
     Returns:
         a RegistrationResult; ``success`` is False (transform = identity) when no correspondence was found.
     """
     from .data.pyramid import build_pyramid
 
+    src, ref = as_points(src, "src"), as_points(ref, "ref")  # read files once
     if model is None:
-        src, ref = as_points(src, "src"), as_points(ref, "ref")  # read files once
         model = shipped_model(choose_model(src, ref, scale), device)
     if estimator not in ("lgr", "ransac"):
         raise ConfigError(f"unknown estimator '{estimator}' (use 'lgr' or 'ransac')")
+    _check_refine_options(refine, max_correspondence_distance)
     cfg = model.cfg
     dev = next(model.parameters()).device
     timings: dict[str, float] = {}
@@ -280,14 +346,66 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
     if scale != 1.0:
         transform[:3, 3] /= scale
         ref_corr, src_corr, ref_nodes, src_nodes = (x / scale for x in (ref_corr, src_corr, ref_nodes, src_nodes))
-    inliers, fitness, rmse = _fitness(ref_corr, src_corr, transform, cfg.fine.acceptance_radius / scale)
     node_corr = np.stack([out["ref_node_corr_indices"].cpu().numpy(), out["src_node_corr_indices"].cpu().numpy()], 1)
+    d = max_correspondence_distance or default_max_correspondence_distance(cfg) / abs(scale)
+    fit = _fit_and_refine(src, ref, transform, ref_corr, src_corr, d, refine if not message else None,
+                          cfg.pyramid.init_voxel_size / abs(scale), cfg.fine.acceptance_radius / scale, timings)
     timings["total"] = time.perf_counter() - start
     return RegistrationResult(
-        transform=transform, ref_corr_points=ref_corr, src_corr_points=src_corr, corr_scores=scores,
+        ref_corr_points=ref_corr, src_corr_points=src_corr, corr_scores=scores,
         ref_nodes=ref_nodes, src_nodes=src_nodes, node_corr=node_corr.astype(np.int64),
         num_salient=(int(out["ref_length_iss"]), int(out["src_length_iss"])), timings=timings,
-        inlier_mask=inliers, fitness=fitness, inlier_rmse=rmse, success=not message, message=message)
+        success=not message, message=message, max_correspondence_distance=d, **fit)
+
+
+def default_max_correspondence_distance(cfg: Config) -> float:
+    """Twice the model's input grid (``cfg.pyramid.init_voxel_size``): 5 cm indoor, 0.6 m outdoor (metres).
+
+    On correctly aligned pairs a point's nearest neighbour on the other cloud lies within about one voxel
+    diagonal (1.7 voxels) of it at the model's own grid; twice the voxel keeps those pairs and little more
+    (``benchmarks/bench_refine.py --distances`` prints fitness under the ground truth against the distance).
+    """
+    return _MCD_GRID_FACTOR * cfg.pyramid.init_voxel_size
+
+
+def _check_refine_options(refine: str | None, max_correspondence_distance: float | None) -> None:
+    from .registration.refine import REFINE_METHODS
+
+    if refine is not None and refine not in REFINE_METHODS:
+        raise ConfigError(f"unknown refine '{refine}' (use {', '.join(REFINE_METHODS)} or None)")
+    if max_correspondence_distance is not None and not (np.isfinite(max_correspondence_distance)
+                                                        and max_correspondence_distance > 0):
+        raise ConfigError(f"max_correspondence_distance must be a positive number, got {max_correspondence_distance}")
+
+
+def _fit_and_refine(src: np.ndarray, ref: np.ndarray, transform: np.ndarray, ref_corr: np.ndarray,
+                    src_corr: np.ndarray, d: float, refine: str | None, grid: float, acceptance_radius: float,
+                    timings: dict[str, float]) -> dict[str, Any]:
+    """Refine ``transform`` (when ``refine``), then the Open3D metrics and index correspondences on the
+    input clouds src (M, 3) / ref (N, 3): the RegistrationResult fields that depend on the final transform."""
+    from scipy.spatial import cKDTree
+
+    from .registration.metrics import evaluate_registration
+
+    t0 = time.perf_counter()
+    ref_tree = cKDTree(ref)
+    refinement = None
+    if refine is not None:
+        from .registration.refine import refine as run_refine
+
+        outcome = run_refine(src, ref, transform, d, method=refine, voxel_size=grid, ref_tree=ref_tree)
+        transform, refinement = outcome.transform, outcome.to_dict()
+        timings["refine"] = time.perf_counter() - t0
+        if not outcome.accepted:
+            warnings.warn(outcome.message, stacklevel=3)
+    fitness, rmse, pairs = evaluate_registration(src, ref, d, transform, ref_tree=ref_tree)
+    corr_indices = np.stack([cKDTree(src).query(src_corr)[1], ref_tree.query(ref_corr)[1]], axis=1) \
+        if len(src_corr) else np.zeros((0, 2))
+    inliers, ratio, _ = _fitness(ref_corr, src_corr, transform, acceptance_radius)
+    timings["evaluate"] = time.perf_counter() - t0 - timings.get("refine", 0.0)
+    return dict(transform=transform, fitness=fitness, inlier_rmse=rmse, correspondence_set=pairs,
+                corr_indices=corr_indices.astype(np.int64), inlier_mask=inliers, inlier_ratio=ratio,
+                refinement=refinement)
 
 
 def _unshift(transform: np.ndarray, ref_off: np.ndarray, src_off: np.ndarray) -> np.ndarray:

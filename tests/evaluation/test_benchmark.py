@@ -218,7 +218,7 @@ def test_top_n_correspondences_and_ransac(run_3dlomatch, model_3dmatch):
     from hybridpoint.api import register
 
     full = register(read_points(MINI / "data" / m["pcd1"]), read_points(MINI / "data" / m["pcd0"]), model_3dmatch,
-                    voxelize=False)
+                    voxelize=False, refine=None)
     rec = summary["pairs"][0]
     assert rec["num_correspondences"] == min(200, len(full.corr_scores)) == 200
     top = np.argsort(-full.corr_scores, kind="stable")[:200]

@@ -335,7 +335,8 @@ def validate_points(points: Any, name: str = "points", min_points: int = 3) -> n
     """Turn ``points`` into a usable (N, 3) float64 C-contiguous array, or say why it cannot be one.
 
     Args:
-        points: array-like (N, 3), torch tensor (any device/dtype) or an Open3D-like object with ``.points``.
+        points: array-like (N, 3), torch tensor (any device/dtype), an Open3D ``geometry.PointCloud`` (``.points``)
+            or ``t.geometry.PointCloud`` (``.point.positions``, any device).
         name: what to call the cloud in error messages.
         min_points: the smallest acceptable N.
 
@@ -350,6 +351,8 @@ def validate_points(points: Any, name: str = "points", min_points: int = 3) -> n
         points = points.detach().cpu().double().numpy()
     elif hasattr(points, "points") and not isinstance(points, np.ndarray):  # open3d.geometry.PointCloud
         points = points.points
+    elif hasattr(points, "point") and hasattr(points.point, "primary_key"):  # open3d.t.geometry.PointCloud
+        points = points.point.positions.cpu().numpy() if "positions" in points.point else np.zeros((0, 3))
     try:
         if np.iscomplexobj(points):
             raise TypeError("complex values")

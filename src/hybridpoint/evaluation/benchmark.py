@@ -166,7 +166,8 @@ def evaluate_pair(model: torch.nn.Module, pair: Pair, kitti: bool, num_correspon
     start = time.perf_counter()
     ref, src = read_points(pair.ref_path), read_points(pair.src_path)
     read_s = time.perf_counter() - start
-    result = register(src, ref, model, voxelize=False, num_correspondences=num_correspondences)
+    # refine=None: the paper's pose1 (LGR) as the reference computes it.
+    result = register(src, ref, model, voxelize=False, num_correspondences=num_correspondences, refine=None)
     timings = {k: float(v) for k, v in result.timings.items()}
     timings["read"] = read_s
     ir = inlier_ratio(result.ref_corr_points, result.src_corr_points, pair.transform, cfg.eval.acceptance_radius)
