@@ -145,7 +145,8 @@ def main() -> None:
     cols = ["n", "RMSE<0.2", "RRE med", "RTE med", "RRE", "RTE", "kept", "s/pair"]
     print(f"\n{'list':<10}{'method':<17}" + "".join(f"{c:>10}" for c in cols))
     for name, label, r in rows:
-        cells = [f"{r['n']:>10d}", f"{100 * r['RR']:>9.1f}%", f"{r['RRE_med']:>9.3f}°", f"{100 * r['RTE_med']:>8.2f}cm",
+        cells = [f"{r['n']:>10d}", f"{100 * r['RR']:>9.1f}%", f"{r['RRE_med']:>9.3f}°",
+                 f"{100 * r['RTE_med']:>8.2f}cm",
                  f"{r['RRE']:>9.3f}°", f"{100 * r['RTE']:>8.2f}cm", f"{100 * r['kept']:>9.0f}%", f"{r['s']:>10.2f}"]
         print(f"{name:<10}{label:<17}" + "".join(cells))
     print("RRE/RTE med: median over all pairs; RRE/RTE: mean over the pairs the model alone gets right; "

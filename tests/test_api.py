@@ -140,3 +140,113 @@ def test_corrupt_checkpoint(tmp_path):
     bad.write_bytes(b"\x00" * 100)
     with pytest.raises(CheckpointError, match="bad.safetensors"):
         hybridpoint.load_model(weights=bad)
+
+
+# --------------------------------------------------------------------------- Open3D semantics, refinement
+
+
+@pytest.fixture(scope="module")
+def tiny_result(tiny_model):
+    src, ref, _ = room_pair(0)
+    return src, ref, hybridpoint.register(src, ref, tiny_model)
+
+
+def test_fitness_is_open3d_evaluate_registration(tiny_result):
+    o3d = pytest.importorskip("open3d")
+    src, ref, r = tiny_result
+    s, t = (o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p)) for p in (src, ref))
+    expected = o3d.pipelines.registration.evaluate_registration(s, t, r.max_correspondence_distance, r.transform)
+    assert r.max_correspondence_distance == pytest.approx(0.05)  # 2 x the tiny model's 2.5 cm input grid
+    assert r.fitness == pytest.approx(expected.fitness, abs=1e-12) and r.fitness > 0
+    assert r.inlier_rmse == pytest.approx(expected.inlier_rmse, rel=1e-9)
+    ours = set(map(tuple, r.correspondence_set.tolist()))
+    assert ours == set(map(tuple, np.asarray(expected.correspondence_set).tolist()))
+
+
+def test_open3d_style_fields(tiny_result):
+    src, ref, r = tiny_result
+    assert r.transformation is r.transform and r.T_ref_src is r.transform
+    k = len(r.correspondence_set)
+    assert r.correspondence_set.dtype == np.int64 and r.correspondence_set.shape == (k, 2)
+    assert r.fitness == pytest.approx(k / len(src))
+    s_idx, r_idx = r.correspondence_set.T
+    assert s_idx.max() < len(src) and r_idx.max() < len(ref) and len(np.unique(s_idx)) == k
+    gaps = np.linalg.norm(r.apply(src[s_idx]) - ref[r_idx], axis=1)
+    assert gaps.max() < r.max_correspondence_distance
+    # the model's correspondences as input indices: the nearest input point of each correspondence point
+    c = len(r.corr_scores)
+    assert r.corr_indices.shape == (c, 2) and r.corr_indices.dtype == np.int64
+    np.testing.assert_allclose(src[r.corr_indices[:, 0]], r.src_corr_points, atol=0.03)  # within a 2.5 cm voxel
+    np.testing.assert_allclose(ref[r.corr_indices[:, 1]], r.ref_corr_points, atol=0.03)
+    assert 0 <= r.inlier_ratio <= 1 and r.inlier_ratio == pytest.approx(r.inlier_mask.mean())
+    d = r.to_dict()
+    for key in ("fitness", "inlier_rmse", "inlier_ratio", "max_correspondence_distance", "refinement"):
+        assert key in d
+    import json
+
+    json.dumps(d)
+
+
+def test_to_open3d_and_tensor_clouds(tiny_model, tiny_result):
+    o3d = pytest.importorskip("open3d")
+    src, ref, r = tiny_result
+    out = r.to_open3d()
+    assert isinstance(out, o3d.pipelines.registration.RegistrationResult)
+    np.testing.assert_array_equal(np.asarray(out.transformation), r.transform)
+    assert out.fitness == r.fitness and out.inlier_rmse == r.inlier_rmse
+    np.testing.assert_array_equal(np.asarray(out.correspondence_set), r.correspondence_set)
+    # open3d.t clouds in (float32 positions) and out
+    t_src, t_ref = (o3d.t.geometry.PointCloud(o3d.core.Tensor(p.astype(np.float32))) for p in (src, ref))
+    rt = hybridpoint.register(t_src, t_ref, tiny_model)
+    assert np.all(np.isfinite(rt.transform)) and 0 < rt.fitness <= 1
+    moved = r.apply(t_src)
+    assert isinstance(moved, o3d.t.geometry.PointCloud)
+    np.testing.assert_allclose(moved.point.positions.numpy(), r.apply(src).astype(np.float32), atol=1e-5)
+    legacy = r.apply(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(src)))
+    np.testing.assert_allclose(np.asarray(legacy.points), r.apply(src), atol=1e-12)
+
+
+def test_to_open3d_without_open3d_is_explained(tiny_result, monkeypatch):
+    import builtins
+
+    real_import = builtins.__import__
+    monkeypatch.setattr(builtins, "__import__", lambda name, *a, **k: (_ for _ in ()).throw(ImportError(name))
+                        if name == "open3d" else real_import(name, *a, **k))
+    with pytest.raises(hybridpoint.HybridPointError, match="pip install open3d"):
+        tiny_result[2].to_open3d()
+
+
+def test_refine_options(tiny_model, tiny_result):
+    from hybridpoint.errors import ConfigError
+
+    src, ref, r = tiny_result
+    assert r.refinement is not None and r.refinement["method"] == "gicp" and "refine" in r.timings
+    plain = hybridpoint.register(src, ref, tiny_model, refine=None)
+    assert plain.refinement is None and not plain.refined and "refine" not in plain.timings
+    if r.refined:  # kept only when at least as good at d
+        assert (r.fitness, -r.inlier_rmse) >= (plain.fitness, -plain.inlier_rmse)
+    else:
+        np.testing.assert_array_equal(r.transform, plain.transform)
+    wide = hybridpoint.register(src, ref, tiny_model, refine=None, max_correspondence_distance=0.2)
+    assert wide.max_correspondence_distance == 0.2 and wide.fitness >= plain.fitness
+    with pytest.raises(ConfigError, match="refine"):
+        hybridpoint.register(src, ref, tiny_model, refine="ndt")
+    with pytest.raises(ConfigError, match="max_correspondence_distance"):
+        hybridpoint.register(src, ref, tiny_model, max_correspondence_distance=-1.0)
+
+
+def test_default_call_refines_the_room_sample():
+    """The issue's target: the bundled room pair within 0.2° / 1 cm of its ground truth with the default call."""
+    from pathlib import Path
+
+    from hybridpoint.registration.metrics import isotropic_transform_error
+
+    samples = Path(__file__).resolve().parents[1] / "samples"
+    if not (samples / "room_src.ply").exists():
+        pytest.skip("samples missing")
+    try:
+        r = hybridpoint.register(samples / "room_src.ply", samples / "room_ref.ply", device="cpu")
+    except hybridpoint.HybridPointError as exc:  # shipped weights absent in this checkout
+        pytest.skip(str(exc))
+    rre, rte = isotropic_transform_error(np.loadtxt(samples / "room_gt.txt"), r.transform)
+    assert r.refined and rre < 0.2 and rte < 0.01, (rre, rte)

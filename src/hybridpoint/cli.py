@@ -30,6 +30,8 @@ ModelOpt = typer.Option(None, "--model", "-m", help="Shipped model: indoor or ou
                         "clouds' extent, outdoor for 30-1000 m scenes).")
 DeviceOpt = typer.Option(None, "--device", help="cpu, cuda, cuda:1 ... (default: CUDA when available).")
 ScaleOpt = typer.Option(1.0, "--scale", help="Multiply coordinates by this first (0.001 for millimetres).")
+RefineOpt = typer.Option("gicp", "--refine", help="Local refinement after the model: gicp (default), icp "
+                         "(point-to-plane) or none (the model's transform as is).")
 
 
 def _fail(message: str, code: int = 2) -> None:
@@ -77,6 +79,7 @@ def register(
     picture: Optional[Path] = typer.Option(None, "--picture", help="Write a before/after PNG."),
     estimator: str = typer.Option("lgr", help="lgr (default) or ransac over the same correspondences."),
     as_json: bool = typer.Option(False, "--json", help="Print a JSON result instead of the matrix."),
+    refine: str = RefineOpt,
 ) -> None:
     """Register SRC onto REF and print the transform that maps SRC into REF.
 
@@ -85,7 +88,8 @@ def register(
     from .api import register as run_register
 
     net = _model(weights, config, model, device)
-    result = run_register(src, ref, net, scale=scale, estimator=estimator, device=device)
+    result = run_register(src, ref, net, scale=scale, estimator=estimator, device=device,
+                          refine=_refine(refine))
     if output is not None:
         _write_transform(output, result)
     if picture is not None:
@@ -95,11 +99,27 @@ def register(
     else:
         for row in result.transform:
             typer.echo(" ".join(f"{v: .8f}" for v in row))
-        typer.echo(f"{len(result.corr_scores)} correspondences, fitness {result.fitness:.3f}, "
+        typer.echo(f"{len(result.corr_scores)} correspondences, fitness {result.fitness:.3f} / inlier_rmse "
+                   f"{result.inlier_rmse:.4g} at {result.max_correspondence_distance:g}, {_refined(result)}, "
                    f"{result.timings.get('total', 0):.2f} s", err=True)
     if not result.success:
         typer.echo(f"hybridpoint: registration failed: {result.message}", err=True)
         raise typer.Exit(1)
+
+
+def _refine(name: str) -> str | None:
+    if name.lower() == "none":
+        return None
+    if name not in ("gicp", "icp"):
+        _fail(f"unknown --refine '{name}' (use gicp, icp or none)")
+    return name
+
+
+def _refined(result) -> str:
+    r = result.refinement
+    if r is None:
+        return "not refined"
+    return f"refined ({r['method']})" if r["accepted"] else f"{r['method']} refinement not kept (worse fit)"
 
 
 def _picture(src, ref, result, path: Path, scale: float) -> None:
@@ -144,6 +164,7 @@ def register_many(
     model: Optional[str] = ModelOpt,
     device: Optional[str] = DeviceOpt,
     scale: float = ScaleOpt,
+    refine: str = RefineOpt,
 ) -> None:
     """Register many pairs with one model, one JSON line per pair; rerun to resume after an interruption.
 
@@ -153,6 +174,7 @@ def register_many(
 
     from .api import register as run_register
 
+    refine_to = _refine(refine)
     rows = _read_pairs(pairs)
     done = set()
     if output.exists():
@@ -169,7 +191,8 @@ def register_many(
             if (row["ref"], row["src"]) in done:
                 continue
             try:
-                result = run_register(row["src"], row["ref"], net, scale=scale, device=device)
+                result = run_register(row["src"], row["ref"], net, scale=scale, device=device,
+                                      refine=refine_to)
                 rec = {"ref": row["ref"], "src": row["src"], **result.to_dict()}
                 ok += result.success
                 failed += not result.success
