@@ -188,6 +188,8 @@ def test_open3d_style_fields(tiny_result):
 
 
 def test_to_open3d_and_tensor_clouds(tiny_model, tiny_result):
+    from hybridpoint.registration import metrics as M
+
     o3d = pytest.importorskip("open3d")
     src, ref, r = tiny_result
     out = r.to_open3d()
@@ -197,8 +199,10 @@ def test_to_open3d_and_tensor_clouds(tiny_model, tiny_result):
     np.testing.assert_array_equal(np.asarray(out.correspondence_set), r.correspondence_set)
     # open3d.t clouds in (float32 positions) and out
     t_src, t_ref = (o3d.t.geometry.PointCloud(o3d.core.Tensor(p.astype(np.float32))) for p in (src, ref))
-    rt = hybridpoint.register(t_src, t_ref, tiny_model)
-    assert np.all(np.isfinite(rt.transform)) and 0 < rt.fitness <= 1
+    rt = hybridpoint.register(t_src, t_ref, tiny_model, refine=None, max_correspondence_distance=0.2)
+    assert np.all(np.isfinite(rt.transform)) and rt.max_correspondence_distance == 0.2
+    wide = M.evaluate_registration(src, ref, 0.2, rt.transform)
+    assert rt.fitness == pytest.approx(wide[0]) and rt.inlier_rmse == pytest.approx(wide[1]) and rt.fitness > 0
     moved = r.apply(t_src)
     assert isinstance(moved, o3d.t.geometry.PointCloud)
     np.testing.assert_allclose(moved.point.positions.numpy(), r.apply(src).astype(np.float32), atol=1e-5)
@@ -227,8 +231,6 @@ def test_refine_options(tiny_model, tiny_result):
         assert (r.fitness, -r.inlier_rmse) >= (plain.fitness, -plain.inlier_rmse)
     else:
         np.testing.assert_array_equal(r.transform, plain.transform)
-    wide = hybridpoint.register(src, ref, tiny_model, refine=None, max_correspondence_distance=0.2)
-    assert wide.max_correspondence_distance == 0.2 and wide.fitness >= plain.fitness
     with pytest.raises(ConfigError, match="refine"):
         hybridpoint.register(src, ref, tiny_model, refine="ndt")
     with pytest.raises(ConfigError, match="max_correspondence_distance"):

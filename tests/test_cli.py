@@ -167,3 +167,9 @@ def test_visualize_with_transform(files, tmp_path):
 
 def test_visualize_needs_an_output(files):
     assert_one_line_error(run("visualize", files / "src.ply", files / "ref.ply", "-t", files / "T.txt"), "nothing to do")
+
+
+def test_register_unknown_refine_is_one_line(files):
+    proc = run("register", files / "src.ply", files / "ref.ply", "--weights", files / "tiny.safetensors",
+               "--refine", "ndt")
+    assert_one_line_error(proc, "--refine", "ndt")

@@ -87,9 +87,9 @@ def register(
     """
     from .api import register as run_register
 
+    refine_to = _refine(refine)
     net = _model(weights, config, model, device)
-    result = run_register(src, ref, net, scale=scale, estimator=estimator, device=device,
-                          refine=_refine(refine))
+    result = run_register(src, ref, net, scale=scale, estimator=estimator, device=device, refine=refine_to)
     if output is not None:
         _write_transform(output, result)
     if picture is not None:
