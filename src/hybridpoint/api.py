@@ -268,7 +268,7 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
     """Register ``src`` onto ``ref``: the rigid transform that maps src into ref.
 
     Args:
-        src / ref: (N, 3) arrays, torch tensors, Open3D point clouds or file paths.
+        src / ref: (N, 3) arrays, torch tensors, Open3D point clouds (legacy or ``open3d.t``) or file paths.
         model: from ``load_model``; default the shipped model that fits the data (:func:`choose_model`: outdoor
             for scenes spanning 30-1000 m, else indoor).
         voxelize: ``"auto"`` grid-subsamples at the model's input voxel when the cloud is denser than it;
