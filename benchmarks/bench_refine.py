@@ -6,8 +6,9 @@ Each pair runs ``hybridpoint.register(src, ref, refine=None)`` once (the default
 chosen by extent, default max_correspondence_distance d); every refiner then starts from that transform on the
 same input clouds at the same d and grid as ``register(refine=...)``:
 
-* ``gicp`` / ``icp``: :func:`hybridpoint.registration.refine.refine` with small_gicp (when installed) and
-  with the NumPy fallback; ``o3d-p2l``: Open3D's point-to-plane ICP on the same grid, for reference.
+* ``gicp`` / ``icp``: :func:`hybridpoint.registration.refine.refine` (two stages: 4 d on a 2-voxel grid, then
+  d on the model's input grid) with small_gicp (when installed) and with the NumPy fallback; ``o3d-p2l``:
+  Open3D's point-to-plane ICP at d on the input grid (one stage), for reference.
 
 Columns: n; RMSE<0.2: share of pairs whose mean src displacement under inv(T_gt) T is < 0.2 m (the per-pair
 3DMatch criterion of compare_baselines; KITTI: RRE < 5° and RTE < 2 m); RRE / RTE: median over all pairs and
@@ -86,7 +87,8 @@ def success_fn(name: str):
     return SETTINGS["3DMatch"][2] if name == "room" else SETTINGS[name][2]
 
 
-def run_list(name: str, max_pairs: int | None, cache: Path | None, distances: bool) -> list[tuple]:
+def run_list(name: str, max_pairs: int | None, cache: Path | None, distances: bool,
+             methods: list[str] | None = None) -> list[tuple]:
     pairs = pairs_for(name, max_pairs)
     cfg = shipped_model("outdoor" if name == "KITTI" else "indoor").cfg
     d, grid = default_max_correspondence_distance(cfg), cfg.pyramid.init_voxel_size
@@ -107,6 +109,8 @@ def run_list(name: str, max_pairs: int | None, cache: Path | None, distances: bo
         base_ok.append(bool(ok(T_gt, T0, src)))
         records["model"].append((T0, secs, True))
         for label, fn in refiners(grid).items():
+            if methods and label not in methods:
+                continue
             t0 = time.perf_counter()
             out = fn(src, ref, T0, d)
             secs = time.perf_counter() - t0
@@ -138,10 +142,13 @@ def main() -> None:
     p.add_argument("--max-pairs", type=int, default=None)
     p.add_argument("--cache", type=Path, default=None, help="folder for the unrefined transforms")
     p.add_argument("--distances", action="store_true", help="print fitness under the ground truth against d")
+    p.add_argument("--methods", nargs="+", default=None,
+                   help="only these refiners (gicp-small_gicp gicp-numpy icp-small_gicp icp-numpy o3d-p2l)")
     args = p.parse_args()
     if args.cache:
         args.cache.mkdir(parents=True, exist_ok=True)
-    rows = [r for name in args.lists for r in run_list(name, args.max_pairs, args.cache, args.distances)]
+    rows = [r for name in args.lists for r in run_list(name, args.max_pairs, args.cache, args.distances,
+                                                              args.methods)]
     cols = ["n", "RMSE<0.2", "RRE med", "RTE med", "RRE", "RTE", "kept", "s/pair"]
     print(f"\n{'list':<10}{'method':<17}" + "".join(f"{c:>10}" for c in cols))
     for name, label, r in rows:

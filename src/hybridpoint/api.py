@@ -284,9 +284,10 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
             points closer than it. Default: twice the model's input grid (:func:`default_max_correspondence_distance`:
             5 cm indoor, 0.6 m outdoor), divided by ``scale``.
         refine: ``"gicp"`` (default), ``"icp"`` (point-to-plane) or None (the model's transform as is, the reference
-            behaviour): local refinement from the model's transform on the input clouds gridded at the model's
-            input voxel, within ``max_correspondence_distance`` (:func:`hybridpoint.registration.refine.refine`;
-            small_gicp when installed, else NumPy). The refined transform is kept only if its fit is not worse.
+            behaviour): local refinement from the model's transform on the input clouds, first within 4 d on a
+            grid of twice the model's input voxel, then within d on the input voxel's grid
+            (:func:`hybridpoint.registration.refine.refine`; small_gicp when installed, else NumPy). The refined
+            transform is kept only if its fit at d is not worse (``result.refinement`` says which).
     Returns:
         a RegistrationResult; ``success`` is False (transform = identity) when no correspondence was found.
     """

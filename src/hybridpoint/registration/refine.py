@@ -5,10 +5,13 @@ same matrix ``T_target_source`` with the arguments in ``(target, source)`` order
 ``small_gicp.align(ref, src, T_ref_src)`` is what :func:`refine` calls.
 
 Backends: ``small_gicp`` (optional, C++, ``pip install small_gicp``) when it is importable, else a NumPy/SciPy
-Gauss-Newton loop with the same cost (``backend="numpy"`` forces it). Both run on the clouds grid-subsampled at
-``voxel_size`` (normals / covariances from the 20 nearest neighbours), pair each src point with its nearest
-ref point within ``max_correspondence_distance`` and stop after ``max_iterations`` or when the update is below
-``1e-4`` rad / ``1e-4 * max_correspondence_distance``.
+Gauss-Newton loop with the same cost (``backend="numpy"`` forces it). Two stages, coarse to fine: first within
+``coarse × d`` on a ``2 × voxel_size`` grid, then within ``d = max_correspondence_distance`` on the
+``voxel_size`` grid (normals / covariances from the 20 nearest neighbours). Each stage pairs each src point with
+its nearest ref point within its distance and stops after ``max_iterations`` or when the update is below
+``1e-4`` rad / ``1e-4`` of its distance. The coarse stage widens the basin: on the 3DMatch mini pairs it brings
+two pairs at 0.10-0.22 m mean displacement to 3-7 cm, where a single stage at ``d`` stays put
+(``benchmarks/bench_refine.py``).
 
 * ``"icp"``: point-to-plane ICP (residual along the ref normal).
 * ``"gicp"``: generalized ICP (plane-to-plane, Segal et al. 2009).
@@ -33,6 +36,7 @@ REFINE_METHODS = ("icp", "gicp")
 BACKENDS = ("auto", "small_gicp", "numpy")
 NEIGHBOURS = 20  # for normals / covariances, as small_gicp's default
 _GICP_EPS = 1e-3  # plane covariance eigenvalues (1, 1, eps), as GICP
+COARSE = 4.0  # the coarse stage's distance, in units of max_correspondence_distance
 
 
 @dataclass
@@ -89,7 +93,7 @@ def is_not_worse(fitness_before: float, rmse_before: float, fitness_after: float
 
 def refine(src: np.ndarray, ref: np.ndarray, T_init: np.ndarray, max_correspondence_distance: float,
            method: str = "gicp", voxel_size: float | None = None, max_iterations: int = 30,
-           backend: str = "auto", ref_tree: cKDTree | None = None) -> Refinement:
+           backend: str = "auto", ref_tree: cKDTree | None = None, coarse: float | None = COARSE) -> Refinement:
     """Refine ``T_init`` (src -> ref) locally.
 
     Args:
@@ -100,6 +104,7 @@ def refine(src: np.ndarray, ref: np.ndarray, T_init: np.ndarray, max_corresponde
         voxel_size: grid the optimiser runs on; None or 0: the clouds as given.
         backend: ``"auto"`` (small_gicp when installed, else NumPy), ``"small_gicp"`` or ``"numpy"``.
         ref_tree: a cKDTree of ``ref`` to reuse for the scores.
+        coarse: the first stage's distance in units of ``max_correspondence_distance``; None or 0: one stage.
     """
     if method not in REFINE_METHODS:
         raise ConfigError(f"unknown refinement '{method}' (use {', '.join(REFINE_METHODS)} or None)")
@@ -115,13 +120,15 @@ def refine(src: np.ndarray, ref: np.ndarray, T_init: np.ndarray, max_corresponde
     d = float(max_correspondence_distance)
     tree = ref_tree if ref_tree is not None else cKDTree(ref)
     fit0, rmse0, _ = evaluate_registration(src, ref, d, T_init, ref_tree=tree)
-    src_g, ref_g = _grid(src, voxel_size), _grid(ref, voxel_size)
-    if len(src_g) < NEIGHBOURS or len(ref_g) < NEIGHBOURS:
-        T, iterations = T_init.copy(), 0
-    elif backend == "small_gicp":
-        T, iterations = _small_gicp(src_g, ref_g, T_init, d, method, max_iterations)
-    else:
-        T, iterations = _numpy_refine(src_g, ref_g, T_init, d, method, max_iterations)
+    stages = [(coarse * d, 2 * voxel_size if voxel_size else None)] if coarse else []
+    T, iterations = T_init.copy(), 0
+    for dist, grid in stages + [(d, voxel_size)]:
+        src_g, ref_g = _grid(src, grid), _grid(ref, grid)
+        if len(src_g) < NEIGHBOURS or len(ref_g) < NEIGHBOURS or not np.all(np.isfinite(T)):
+            continue
+        step = _small_gicp if backend == "small_gicp" else _numpy_refine
+        T, n = step(src_g, ref_g, T, dist, method, max_iterations)
+        iterations += n
     if np.all(np.isfinite(T)):
         fit1, rmse1, _ = evaluate_registration(src, ref, d, T, ref_tree=tree)
     else:
