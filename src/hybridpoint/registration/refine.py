@@ -72,7 +72,8 @@ class Refinement:
         return {"method": self.method, "backend": self.backend, "accepted": self.accepted,
                 "iterations": self.iterations, "fitness_before": self.fitness_before,
                 "inlier_rmse_before": self.rmse_before, "fitness_after": self.fitness_after,
-                "inlier_rmse_after": self.rmse_after, "seconds": self.seconds, "message": self.message}
+                "inlier_rmse_after": self.rmse_after if np.isfinite(self.rmse_after) else None,  # JSON-safe
+                "seconds": self.seconds, "message": self.message}
 
 
 def have_small_gicp() -> bool:
