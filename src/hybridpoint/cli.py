@@ -747,13 +747,13 @@ def train(
 
     Example: hybridpoint train -d 3dmatch --root data/3DMatch -o runs/3dmatch --val-metadata val
 
-    Several GPUs: torchrun --nproc_per_node 2 -m hybridpoint.training.distributed --dataset 3dmatch --root ... --out ...
+    Several GPUs: torchrun --nproc_per_node 2 -m hybridpoint.training.launch --dataset 3dmatch --root ... --out ...
     """
     if dataset not in TRAIN_DATASETS:
         _fail(f"unknown dataset '{dataset}' (choose from: {', '.join(TRAIN_DATASETS)})")
     _check_run_folder(output, resume, overwrite)
     _check_device(device)
-    from .training.distributed import main as train_main
+    from .training.launch import main as train_main
     from .training.trainer import read_history
 
     argv = ["--dataset", dataset, "--root", str(root), "--out", str(output), "--train-metadata", train_metadata,
