@@ -29,8 +29,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ..errors import ConfigError
+from ..geometry import apply_transform
 from .metrics import evaluate_registration
-from .procrustes import apply_transform
 
 REFINE_METHODS = ("icp", "gicp")
 BACKENDS = ("auto", "small_gicp", "numpy")
