@@ -51,6 +51,8 @@ ModelOpt = typer.Option(None, "--model", "-m", help="Shipped model: indoor or ou
                         "clouds' extent, outdoor for 30-1000 m scenes).")
 DeviceOpt = typer.Option(None, "--device", help="cpu, cuda, cuda:1 ... (default: CUDA when available).")
 ScaleOpt = typer.Option(1.0, "--scale", help="Multiply coordinates by this first (0.001 for millimetres).")
+RefineOpt = typer.Option("gicp", "--refine", help="Local refinement after the model: gicp (default), icp "
+                         "(point-to-plane) or none (the model's transform as is).")
 
 TRANSFORM_OUTPUTS = (".txt", ".npy", ".json", ".log")
 
@@ -148,6 +150,7 @@ def register(
                                            "exist)."),
     estimator: str = typer.Option("lgr", help="lgr (default) or ransac over the same correspondences."),
     as_json: bool = typer.Option(False, "--json", help="Print a JSON result instead of the matrix."),
+    refine: str = RefineOpt,
 ) -> None:
     """Register SRC onto REF and print the transform that maps SRC into REF.
 
@@ -158,8 +161,9 @@ def register(
     _check_device(device)
     from .api import register as run_register
 
+    refine_to = _refine(refine)
     net = _model(weights, config, model, device)
-    result = run_register(src, ref, net, scale=scale, estimator=estimator, device=device)
+    result = run_register(src, ref, net, scale=scale, estimator=estimator, device=device, refine=refine_to)
     if output is not None:
         _write_transform(output, result)
     if picture is not None:
@@ -169,11 +173,27 @@ def register(
     else:
         for row in result.transform:
             typer.echo(" ".join(f"{v: .8f}" for v in row))
-        typer.echo(f"{len(result.corr_scores)} correspondences, fitness {result.fitness:.3f}, "
+        typer.echo(f"{len(result.corr_scores)} correspondences, fitness {result.fitness:.3f} / inlier_rmse "
+                   f"{result.inlier_rmse:.4g} at {result.max_correspondence_distance:g}, {_refined(result)}, "
                    f"{result.timings.get('total', 0):.2f} s", err=True)
     if not result.success:
         typer.echo(f"hybridpoint: registration failed: {result.message}", err=True)
         raise typer.Exit(1)
+
+
+def _refine(name: str) -> str | None:
+    if name.lower() == "none":
+        return None
+    if name not in ("gicp", "icp"):
+        _fail(f"unknown --refine '{name}' (use gicp, icp or none)")
+    return name
+
+
+def _refined(result) -> str:
+    r = result.refinement
+    if r is None:
+        return "not refined"
+    return f"refined ({r['method']})" if r["accepted"] else f"{r['method']} refinement not kept (worse fit)"
 
 
 def _picture(src, ref, result, path: Path, scale: float) -> None:
@@ -374,6 +394,7 @@ def register_many(
     model: Optional[str] = ModelOpt,
     device: Optional[str] = DeviceOpt,
     scale: float = ScaleOpt,
+    refine: str = RefineOpt,
 ) -> None:
     """Register many pairs with one model, one JSON line per pair; rerun to resume after an interruption.
 
@@ -389,11 +410,12 @@ def register_many(
         _fail(f"{output}: --output folder {output.parent} does not exist (create it first)")
     _check_output(log, "--log", (".log",))
     _check_device(device)
+    refine_to = _refine(refine)
     rows = _read_pairs(pairs)
     with _Lock(output):
         results = Results(output)
         done, retried = results.prepare(rows)
-        counts = _run_pairs(rows, results, done, weights, config, model, device, scale)
+        counts = _run_pairs(rows, results, done, weights, config, model, device, scale, refine_to)
         if log is not None:
             _write_pairs_log(log, results.records)
     states = _states(results, rows)
@@ -406,7 +428,7 @@ def register_many(
 
 
 def _run_pairs(rows: list[dict], results: Results, done: set, weights, config, model, device,
-               scale: float) -> dict[str, int]:
+               scale: float, refine: str | None = "gicp") -> dict[str, int]:
     from tqdm import tqdm
 
     counts = dict(ok=0, failed=0, errors=0, skipped=0)
@@ -425,7 +447,7 @@ def _run_pairs(rows: list[dict], results: Results, done: set, weights, config, m
     net = _model(weights, config, model, device)
     for row in tqdm(todo, desc="pairs", unit="pair", file=sys.stderr, disable=None):
         try:
-            result = run_register(row["src"], row["ref"], net, scale=scale, device=device)
+            result = run_register(row["src"], row["ref"], net, scale=scale, device=device, refine=refine)
             rec = {"ref": row["ref"], "src": row["src"], **result.to_dict()}
             counts["ok" if result.success else "failed"] += 1
         except HybridPointError as exc:
