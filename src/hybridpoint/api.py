@@ -20,37 +20,55 @@ import torch
 from .config import Config
 from .data.grid import grid_subsample
 from .data.io import as_points
-from .errors import ConfigError, PointCloudError
+from .errors import ConfigError, HybridPointError, PointCloudError
 from .model.checkpoint import load_checkpoint
 from .model.hybridpoint import HybridPoint
 from .geometry import apply_transform, inverse_transform
 
 # Coordinates beyond this (in metres) lose float32 precision; such clouds are shifted before the model.
 _CENTER_BEYOND = 1e3
+DEFAULT_REFINE = "gicp"  # register's local refinement (None: the model's transform as is)
+_MCD_GRID_FACTOR = 2.0  # the default max_correspondence_distance in model input voxels
 
 
 @dataclass
 class RegistrationResult:
-    """What ``register`` returns. All arrays are NumPy, in the input clouds' own frames.
+    """What ``register`` returns. All arrays are NumPy, in the input clouds' own frames and units.
+
+    Directions: ``transform`` is ``T_ref_src`` (``ref ≈ R @ src + t``). In Open3D's words src is the *source* and
+    ref the *target* (``evaluate_registration(source=src, target=ref, d, transform)``); small_gicp calls the same
+    matrix ``T_target_source`` and takes ``align(target=ref, source=src, ...)``.
 
     Attributes:
-        transform: (4, 4) float64, ``T_ref_src``: ``ref ≈ R @ src + t``.
-        ref_corr_points / src_corr_points: (C, 3) dense correspondences; ``corr_scores`` (C,) their probability.
+        transform: (4, 4) float64 ``T_ref_src``; also ``transformation`` (Open3D's name) and ``T_ref_src``.
+        fitness / inlier_rmse: exactly Open3D's ``evaluate_registration(src, ref, max_correspondence_distance,
+            transform)`` on the clouds as passed in: the share of src points whose nearest ref point is closer
+            than the distance, and the RMSE of those distances (input units).
+        correspondence_set: (K, 2) int64 ``(src index, ref index)`` of those pairs (Open3D's order and meaning).
+        max_correspondence_distance: the distance used (input units).
+        ref_corr_points / src_corr_points: (C, 3) the model's dense correspondences; ``corr_scores`` (C,) their
+            probability.
+        corr_indices: (C, 2) int64 ``(src index, ref index)`` into the input clouds: the input point nearest to
+            each model correspondence point (the same point when the clouds were not voxelised; otherwise the
+            model saw voxel centroids and this is the closest original point).
+        inlier_mask: (C,) bool, model correspondences within the model's acceptance radius under ``transform``;
+            ``inlier_ratio`` their share (what ``fitness`` meant before 0.2).
         ref_nodes / src_nodes: (N, 3) / (M, 3) nodes (salient first, see ``num_salient``).
         node_corr: (P, 2) int64 matched (ref, src) node indices.
         num_salient: (ref, src) number of salient nodes.
         timings: seconds per stage.
-        inlier_mask: (C,) bool, correspondences within the model's acceptance radius under ``transform``.
-        fitness: share of correspondences within the acceptance radius under ``transform``.
-        inlier_rmse: RMSE of those inlier residuals (m).
+        refinement: what the local refinement did (``Refinement.to_dict()``: method, backend, accepted, fitness
+            and RMSE before / after, seconds, message), or None when it did not run (it runs only on successful
+            estimates). When the refined fit was worse the unrefined transform is kept and
+            ``refinement["accepted"]`` is False.
         success: whether the estimate passed the calibrated checks of
             :mod:`hybridpoint.registration.confidence` (False also when no transform could be estimated).
-        confidence: 0-1, the calibrated probability-like score behind ``success``.
+        confidence: 0-1, the calibrated score behind ``success`` (of the model's estimate, before refinement).
         failure_reason / message: why ``success`` is False (empty when it is True).
-        diagnostics: the criterion's inputs (inlier_ratio, num_inliers, overlap, constraint).
+        diagnostics: the criterion's inputs (inlier_ratio, num_inliers, inlier_cells, overlap, constraint).
         num_hypotheses: network passes run (1 without rotation search); search_rotation: (3, 3) the rotation
             of the source (about its centroid) under which the chosen estimate was found; search_log: one dict
-            per pass (its source rotation and angle, confidence, success and criterion inputs).
+            per pass (its source rotation and angle, transform, confidence, success and criterion inputs).
     """
 
     transform: np.ndarray
@@ -67,6 +85,11 @@ class RegistrationResult:
     inlier_rmse: float = 0.0
     success: bool = True
     message: str = ""
+    inlier_ratio: float = 0.0
+    max_correspondence_distance: float = 0.0
+    correspondence_set: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), dtype=np.int64))
+    corr_indices: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), dtype=np.int64))
+    refinement: dict[str, Any] | None = None
     confidence: float = 0.0
     diagnostics: dict[str, float] = field(default_factory=dict)
     num_hypotheses: int = 1
@@ -78,6 +101,11 @@ class RegistrationResult:
         return self.message
 
     @property
+    def transformation(self) -> np.ndarray:
+        """Open3D's name for ``transform``."""
+        return self.transform
+
+    @property
     def T_ref_src(self) -> np.ndarray:
         return self.transform
 
@@ -86,9 +114,34 @@ class RegistrationResult:
         """The inverse transform: maps ref into src."""
         return invert_transform(self.transform)
 
-    def apply(self, points: np.ndarray) -> np.ndarray:
-        """Map (N, 3) src-frame points into the ref frame."""
+    @property
+    def refined(self) -> bool:
+        """The returned transform is the refined one."""
+        return bool(self.refinement and self.refinement["accepted"])
+
+    def apply(self, points: Any) -> Any:
+        """Map src-frame points into the ref frame: (N, 3) array -> (N, 3) float64 array; an Open3D
+        ``geometry.PointCloud`` or ``t.geometry.PointCloud`` -> a transformed copy of the same type."""
+        if hasattr(points, "transform") and hasattr(points, "clone"):  # open3d.t.geometry.PointCloud
+            import open3d as o3d
+
+            return points.clone().transform(o3d.core.Tensor(self.transform))
+        if hasattr(points, "transform") and hasattr(points, "points"):  # open3d.geometry.PointCloud
+            return type(points)(points).transform(self.transform)
         return apply_transform(points, self.transform)
+
+    def to_open3d(self) -> Any:
+        """An ``open3d.pipelines.registration.RegistrationResult`` with this transformation, fitness, inlier_rmse
+        and correspondence_set."""
+        try:
+            import open3d as o3d
+        except ImportError:
+            raise HybridPointError("to_open3d needs Open3D: pip install open3d (or open3d-cpu)") from None
+        out = o3d.pipelines.registration.RegistrationResult()
+        out.transformation = self.transform
+        out.fitness, out.inlier_rmse = self.fitness, self.inlier_rmse
+        out.correspondence_set = o3d.utility.Vector2iVector(self.correspondence_set.astype(np.int32))
+        return out
 
     def to_dict(self) -> dict[str, Any]:
         """A JSON-friendly summary (no point arrays)."""
@@ -101,6 +154,10 @@ class RegistrationResult:
             "num_salient": list(self.num_salient),
             "fitness": self.fitness,
             "inlier_rmse": self.inlier_rmse,
+            "max_correspondence_distance": self.max_correspondence_distance,
+            "num_correspondence_set": int(len(self.correspondence_set)),
+            "inlier_ratio": self.inlier_ratio,
+            "refinement": self.refinement,
             "success": self.success,
             "confidence": self.confidence,
             "failure_reason": self.message,
@@ -282,12 +339,13 @@ def _check_register_options(scale: Any, voxelize: Any, num_correspondences: Any,
 def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: str | torch.device | None = None,
              voxelize: bool | str = "auto", scale: float = 1.0, neighbor_limits: list[int] | None = None,
              num_correspondences: int | None = None, estimator: str = "lgr", ransac_iterations: int = 1000,
-             seed: int | None = 0, memory_limit: int | str | None = None, rotation_search: bool | str = "auto",
-             search_space: str | None = None) -> RegistrationResult:
+             seed: int | None = 0, memory_limit: int | str | None = None,
+             max_correspondence_distance: float | None = None, refine: str | None = DEFAULT_REFINE,
+             rotation_search: bool | str = "auto", search_space: str | None = None) -> RegistrationResult:
     """Register ``src`` onto ``ref``: the rigid transform that maps src into ref.
 
     Args:
-        src / ref: (N, 3) arrays, torch tensors, Open3D point clouds or file paths.
+        src / ref: (N, 3) arrays, torch tensors, Open3D point clouds (legacy or ``open3d.t``) or file paths.
         model: from ``load_model``; default the shipped model that fits the data (:func:`choose_model`: outdoor
             for scenes spanning 30-1000 m, else indoor).
         voxelize: ``"auto"`` grid-subsamples at the model's input voxel when the cloud is denser than it;
@@ -306,6 +364,15 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
         memory_limit: refuse (PointCloudError) before building anything when the estimated memory exceeds this
             (bytes or e.g. ``"8G"``; ``"off"`` disables); default ``$HYBRIDPOINT_MEMORY_LIMIT``, else 75 % of the
             available memory (see :mod:`hybridpoint.data.memory`).
+        max_correspondence_distance: Open3D's ``d``, in input units: ``fitness`` / ``inlier_rmse`` /
+            ``correspondence_set`` are ``evaluate_registration(src, ref, d, transform)`` and refinement pairs
+            points closer than it. Default: twice the model's input grid (:func:`default_max_correspondence_distance`:
+            5 cm indoor, 0.6 m outdoor), divided by ``scale``.
+        refine: ``"gicp"`` (default), ``"icp"`` (point-to-plane) or None (the model's transform as is, the reference
+            behaviour): local refinement from the model's transform on the input clouds, first within 4 d on a
+            grid of twice the model's input voxel, then within d on the input voxel's grid
+            (:func:`hybridpoint.registration.refine.refine`; small_gicp when installed, else NumPy). The refined
+            transform is kept only if its fit at d is not worse (``result.refinement`` says which).
     Returns:
         a RegistrationResult; ``success`` / ``confidence`` / ``failure_reason`` say whether to trust it
         (:mod:`hybridpoint.registration.confidence`).
@@ -317,11 +384,12 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
 
     _check_register_options(scale, voxelize, num_correspondences, memory_limit)
     mode = rs.normalize_mode(rotation_search)
+    src, ref = as_points(src, "src"), as_points(ref, "ref")  # read files once
     if model is None:
-        src, ref = as_points(src, "src"), as_points(ref, "ref")  # read files once
         model = shipped_model(choose_model(src, ref, scale), device)
     if estimator not in ("lgr", "ransac"):
         raise ConfigError(f"unknown estimator '{estimator}' (use 'lgr' or 'ransac')")
+    _check_refine_options(refine, max_correspondence_distance)
     cfg = model.cfg
     space = search_space or ("yaw" if cfg.pyramid.init_voxel_size >= 0.1 else "so3")
     if space not in ("so3", "yaw"):
@@ -370,7 +438,8 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
                 best, best_verdict = estimate, verdict
             if mode == "auto" and best_verdict.success:
                 break
-    return _result(best, best_verdict, log, timings, start, cfg, ref_off, src_off, scale)
+    return _result(best, best_verdict, log, timings, start, cfg, ref_off, src_off, scale, src, ref,
+                   max_correspondence_distance, refine)
 
 
 def _log_entry(R: np.ndarray, estimate: _Estimate, verdict) -> dict[str, Any]:
@@ -427,7 +496,8 @@ def _estimate(model: HybridPoint, batch: dict, timings: dict, num_correspondence
 
 
 def _result(best: _Estimate, verdict, log: list[dict], timings: dict, start: float, cfg: Config, ref_off: np.ndarray,
-            src_off: np.ndarray, scale: float) -> RegistrationResult:
+            src_off: np.ndarray, scale: float, src: np.ndarray, ref: np.ndarray,
+            max_correspondence_distance: float | None, refine: str | None) -> RegistrationResult:
     """The chosen estimate back in the input frames: undo the per-cloud offsets, then the scale."""
     out = best.out
     np_ = lambda x: x.detach().cpu().numpy().astype(np.float64)  # noqa: E731
@@ -443,16 +513,18 @@ def _result(best: _Estimate, verdict, log: list[dict], timings: dict, start: flo
         T = _unshift(entry["transform"], ref_off, src_off)
         T[:3, 3] /= scale
         entry["transform"] = T.tolist()
-    inliers, fitness, rmse = _fitness(ref_corr, src_corr, transform, cfg.fine.acceptance_radius / scale)
     node_corr = np.stack([out.node_corr.ref_indices.cpu().numpy(), out.node_corr.src_indices.cpu().numpy()], 1)
+    d = max_correspondence_distance or default_max_correspondence_distance(cfg) / abs(scale)
+    fit = _fit_and_refine(src, ref, transform, ref_corr, src_corr, d, refine if verdict.success else None,
+                          cfg.pyramid.init_voxel_size / abs(scale), cfg.fine.acceptance_radius / scale, timings)
     timings["total"] = time.perf_counter() - start
     return RegistrationResult(
-        transform=transform, ref_corr_points=ref_corr, src_corr_points=src_corr, corr_scores=best.scores,
+        ref_corr_points=ref_corr, src_corr_points=src_corr, corr_scores=best.scores,
         ref_nodes=ref_nodes, src_nodes=src_nodes, node_corr=node_corr.astype(np.int64),
         num_salient=(out.nodes.ref_num_salient, out.nodes.src_num_salient), timings=timings,
-        inlier_mask=inliers, fitness=fitness, inlier_rmse=rmse, success=verdict.success,
-        message=verdict.failure_reason, confidence=verdict.confidence, diagnostics=dict(verdict.features),
-        num_hypotheses=len(log), search_rotation=M[:3, :3].copy(), search_log=log)
+        success=verdict.success, message=verdict.failure_reason, max_correspondence_distance=d,
+        confidence=verdict.confidence, diagnostics=dict(verdict.features), num_hypotheses=len(log),
+        search_rotation=M[:3, :3].copy(), search_log=log, **fit)
 
 
 def _unshift(transform: np.ndarray, ref_off: np.ndarray, src_off: np.ndarray) -> np.ndarray:

@@ -54,6 +54,8 @@ ScaleOpt = typer.Option(1.0, "--scale", help="Multiply coordinates by this first
 RotationSearchOpt = typer.Option(
     "auto", "--rotation-search", help="auto: when the first pass is not confident, also try the source turned "
     "(any rotation indoors, yaw steps outdoors) and keep the most confident; on: always; off: one pass (the paper).")
+RefineOpt = typer.Option("gicp", "--refine", help="Local refinement after the model: gicp (default), icp "
+                         "(point-to-plane) or none (the model's transform as is).")
 
 TRANSFORM_OUTPUTS = (".txt", ".npy", ".json", ".log")
 
@@ -152,6 +154,7 @@ def register(
     estimator: str = typer.Option("lgr", help="lgr (default) or ransac over the same correspondences."),
     rotation_search: str = RotationSearchOpt,
     as_json: bool = typer.Option(False, "--json", help="Print a JSON result instead of the matrix."),
+    refine: str = RefineOpt,
 ) -> None:
     """Register SRC onto REF and print the transform that maps SRC into REF.
 
@@ -162,8 +165,9 @@ def register(
     _check_device(device)
     from .api import register as run_register
 
+    refine_to = _refine(refine)
     net = _model(weights, config, model, device)
-    result = run_register(src, ref, net, scale=scale, estimator=estimator, device=device,
+    result = run_register(src, ref, net, scale=scale, estimator=estimator, device=device, refine=refine_to,
                           rotation_search=rotation_search)
     if output is not None:
         _write_transform(output, result)
@@ -175,11 +179,27 @@ def register(
         for row in result.transform:
             typer.echo(" ".join(f"{v: .8f}" for v in row))
         searched = f", {result.num_hypotheses} orientations tried" if result.num_hypotheses > 1 else ""
-        typer.echo(f"{len(result.corr_scores)} correspondences, fitness {result.fitness:.3f}, confidence "
-                   f"{result.confidence:.2f}{searched}, {result.timings.get('total', 0):.2f} s", err=True)
+        typer.echo(f"{len(result.corr_scores)} correspondences, fitness {result.fitness:.3f} / inlier_rmse "
+                   f"{result.inlier_rmse:.4g} at {result.max_correspondence_distance:g}, {_refined(result)}, "
+                   f"confidence {result.confidence:.2f}{searched}, {result.timings.get('total', 0):.2f} s", err=True)
     if not result.success:
         typer.echo(f"hybridpoint: registration failed: {result.message}", err=True)
         raise typer.Exit(1)
+
+
+def _refine(name: str) -> str | None:
+    if name.lower() == "none":
+        return None
+    if name not in ("gicp", "icp"):
+        _fail(f"unknown --refine '{name}' (use gicp, icp or none)")
+    return name
+
+
+def _refined(result) -> str:
+    r = result.refinement
+    if r is None:
+        return "not refined"
+    return f"refined ({r['method']})" if r["accepted"] else f"{r['method']} refinement not kept (worse fit)"
 
 
 def _picture(src, ref, result, path: Path, scale: float) -> None:
@@ -380,6 +400,7 @@ def register_many(
     model: Optional[str] = ModelOpt,
     device: Optional[str] = DeviceOpt,
     scale: float = ScaleOpt,
+    refine: str = RefineOpt,
     rotation_search: str = RotationSearchOpt,
 ) -> None:
     """Register many pairs with one model, one JSON line per pair; rerun to resume after an interruption.
@@ -396,11 +417,12 @@ def register_many(
         _fail(f"{output}: --output folder {output.parent} does not exist (create it first)")
     _check_output(log, "--log", (".log",))
     _check_device(device)
+    refine_to = _refine(refine)
     rows = _read_pairs(pairs)
     with _Lock(output):
         results = Results(output)
         done, retried = results.prepare(rows)
-        counts = _run_pairs(rows, results, done, weights, config, model, device, scale)
+        counts = _run_pairs(rows, results, done, weights, config, model, device, scale, refine_to, rotation_search)
         if log is not None:
             _write_pairs_log(log, results.records)
     states = _states(results, rows)
@@ -413,7 +435,7 @@ def register_many(
 
 
 def _run_pairs(rows: list[dict], results: Results, done: set, weights, config, model, device,
-               scale: float) -> dict[str, int]:
+               scale: float, refine: str | None = "gicp", rotation_search: str = "auto") -> dict[str, int]:
     from tqdm import tqdm
 
     counts = dict(ok=0, failed=0, errors=0, skipped=0)
@@ -432,7 +454,7 @@ def _run_pairs(rows: list[dict], results: Results, done: set, weights, config, m
     net = _model(weights, config, model, device)
     for row in tqdm(todo, desc="pairs", unit="pair", file=sys.stderr, disable=None):
         try:
-            result = run_register(row["src"], row["ref"], net, scale=scale, device=device,
+            result = run_register(row["src"], row["ref"], net, scale=scale, device=device, refine=refine,
                                   rotation_search=rotation_search)
             rec = {"ref": row["ref"], "src": row["src"], **result.to_dict()}
             counts["ok" if result.success else "failed"] += 1
@@ -531,12 +553,13 @@ def visualize(
     if output is not None:
         from .visualization.plots import plot_alignment
 
-        typer.echo(str(plot_alignment(ref_pts, src_pts, T, output)))
+        typer.echo(str(plot_alignment(ref_pts, src_pts, T, output, ref_name=ref.name, src_name=src.name)))
     if correspondences is not None:
         from .visualization.plots import plot_correspondences
 
         typer.echo(str(plot_correspondences(ref_pts, src_pts, result.ref_corr_points, result.src_corr_points,
-                                            correspondences, inlier_mask=inliers)))
+                                            correspondences, inlier_mask=inliers, ref_name=ref.name,
+                                            src_name=src.name)))
     if html is not None:
         from .visualization.html import write_html
 
@@ -545,7 +568,7 @@ def visualize(
             kwargs = dict(ref_corr=result.ref_corr_points, src_corr=result.src_corr_points, inlier_mask=inliers,
                           ref_nodes=result.ref_nodes, src_nodes=result.src_nodes,
                           ref_num_salient=result.num_salient[0], src_num_salient=result.num_salient[1])
-        typer.echo(str(write_html(html, ref_pts, src_pts, T, **kwargs)))
+        typer.echo(str(write_html(html, ref_pts, src_pts, T, title=f"{src.name} → {ref.name}", **kwargs)))
     if show:
         from .visualization.viewer import show as show_window
 
@@ -657,21 +680,20 @@ def evaluate_logs(
     gt_dir: Path = typer.Argument(..., help="Benchmark folder with <scene>/gt.log and gt.info."),
     est_dir: Path = typer.Argument(..., help="Folder with <scene>/est.log."),
     rmse_threshold: float = typer.Option(0.2, help="RMSE threshold (m) of the official criterion."),
+    present_only: bool = typer.Option(False, "--present-only", help="Score only the pairs present in the logs "
+                                      "(labelled RR(present); not the benchmark's RR)."),
     as_json: bool = typer.Option(False, "--json", help="Print JSON."),
 ) -> None:
     """Official 3DMatch-style registration recall of est.log files against gt.log / gt.info (no clouds needed).
 
     Example: hybridpoint evaluate-logs benchmarks/3DMatch results/3DMatch --json
     """
-    from .evaluation.logs import evaluate_logs as score
+    from .evaluation.logs import evaluate_logs as score, format_logs_summary, missing_warning
 
-    summary = score(gt_dir, est_dir, rmse_threshold=rmse_threshold)
-    if as_json:
-        typer.echo(json.dumps(summary))
-        return
-    for scene, rec in summary["per_scene"].items():
-        typer.echo(f"{scene:45s} RR {100 * rec['registration_recall']:6.2f} %  ({rec['pairs']} pairs)")
-    typer.echo(f"{'mean over scenes':45s} RR {100 * summary['registration_recall']:6.2f} %")
+    summary = score(gt_dir, est_dir, rmse_threshold=rmse_threshold, present_only=present_only)
+    if missing_warning(summary):
+        typer.echo(f"hybridpoint: warning: {missing_warning(summary)}", err=True)
+    typer.echo(json.dumps(summary) if as_json else format_logs_summary(summary), nl=as_json)
 
 
 # ------------------------------------------------------------------------------------------ training
