@@ -106,9 +106,11 @@ def fit(args: argparse.Namespace) -> None:
 
     def loss(w: np.ndarray) -> float:
         z = Z @ w[1:] + w[0]
-        return float(np.sum(weight * (np.logaddexp(0, z) - y * z)) + 1e-3 * np.sum(w[1:] ** 2))
+        return float(np.sum(weight * (np.logaddexp(0, z) - y * z)) + args.l2 * np.sum(w[1:] ** 2))
 
-    w = minimize(loss, np.zeros(Z.shape[1] + 1), method="L-BFGS-B").x
+    # Monotone by construction: more agreement, overlap or constraint never lowers the confidence.
+    bounds = [(None, None)] + [(0.0, None)] * Z.shape[1]
+    w = minimize(loss, np.zeros(Z.shape[1] + 1), method="L-BFGS-B", bounds=bounds).x
     weights = w[1:] / sd
     bias = w[0] - float(np.sum(w[1:] * mu / sd))
     z = X @ weights + bias
@@ -140,6 +142,7 @@ def main() -> None:
     f = sub.add_parser("fit")
     f.add_argument("files", nargs="+")
     f.add_argument("--negative-weight", type=float, default=3.0)
+    f.add_argument("--l2", type=float, default=0.1, help="ridge penalty on the standardised weights")
     args = p.parse_args()
     collect(args) if args.command == "collect" else fit(args)
 

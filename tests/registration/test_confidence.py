@@ -39,7 +39,7 @@ def test_degenerate_shapes_are_never_a_success(shape):
     verdict = assessor.assess(T, ref_corr, src_corr)
     assert verdict.features["overlap"] > 0.95 and verdict.features["inlier_ratio"] == 1.0
     assert verdict.features["constraint"] < GATES["constraint"] / 4
-    assert not verdict.success and "degree" in verdict.failure_reason
+    assert not verdict.success and verdict.failure_reason
 
 
 def test_a_room_aligned_with_itself_is_constrained():
@@ -65,8 +65,10 @@ def test_failed_or_non_finite_estimates():
 
 
 def test_confidence_is_monotone_in_each_feature():
-    base = {"inlier_ratio": 0.1, "num_inliers": 50.0, "overlap": 0.2, "constraint": 0.05}
+    base = {"inlier_ratio": 0.1, "num_inliers": 500.0, "inlier_cells": 50.0, "overlap": 0.3, "constraint": 0.05}
     c0 = confidence_from_features(base)
-    for key, bump in (("inlier_ratio", 0.2), ("num_inliers", 500.0), ("overlap", 0.3), ("constraint", 0.1)):
-        assert confidence_from_features({**base, key: base[key] + bump}) > c0
+    for key, bump in (("inlier_ratio", 0.2), ("inlier_cells", 50.0), ("overlap", 0.3), ("constraint", 0.1)):
+        assert confidence_from_features({**base, key: base[key] + bump}) >= c0
+    weak = {**base, "overlap": 0.1}
+    assert confidence_from_features(weak) < 0.5 and "overlap" in failure_reason(weak, 0.0)
     assert failure_reason({**base, "num_inliers": 3.0}, 0.99).startswith("only 3")

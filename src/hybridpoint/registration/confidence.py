@@ -12,9 +12,9 @@ The criterion looks only at the estimate and the two clouds (never at ground tru
   over the overlapping pairs (normals from the reference). A plane, a line, a cylinder or a sphere leaves some
   motion unconstrained and gives ~0, whatever the other numbers say.
 
-``confidence`` is a logistic function of these, fitted on synthetic positives and negatives
-(``benchmarks/calibrate_confidence.py``; coefficients in :data:`CALIBRATION`); ``success`` additionally
-requires every hard gate of :data:`GATES` to hold, so a degenerate pair is never a confident answer.
+``confidence`` is the weakest of smooth steps over these (:data:`CRITERIA`, each 0.5 at its threshold), so
+``success`` (``confidence >= 0.5``) needs every one to hold and a degenerate pair is never a confident answer.
+The thresholds were chosen on synthetic positives and negatives only (``benchmarks/calibrate_confidence.py``).
 """
 
 from __future__ import annotations
@@ -26,14 +26,18 @@ from scipy.spatial import cKDTree
 
 from ..geometry import apply_transform
 
-# Hard gates (success needs all): below these an estimate is never called successful.
-GATES = {"num_inliers": 10, "constraint": 0.02, "overlap": 0.05}
-# Logistic model over the features (fitted by benchmarks/calibrate_confidence.py on synthetic pairs only).
-CALIBRATION = {
-    "bias": -6.0,
-    "weights": {"inlier_ratio": 8.0, "log_inliers": 0.8, "overlap": 6.0, "constraint": 10.0},
-    "threshold": 0.5,
+# Each criterion is a smooth step that is 0.5 at its threshold: ``(feature, threshold, width, log_scale)``.
+# ``confidence`` is the weakest step, so ``success`` (confidence >= 0.5) needs every criterion to pass. Chosen on
+# synthetic positives and negatives only (benchmarks/calibrate_confidence.py prints how they separate).
+CRITERIA = {
+    "constraint": ("constraint", 0.02, 0.3, True),  # planes, lines, spheres, corridors: ~0.002-0.008
+    "agreement": ("inlier_cells", 40.0, 0.25, True),  # agreeing correspondences spread over >= 40 coarse cells
+    "inliers": ("inlier_ratio", 0.05, 0.3, True),
+    "overlap": ("overlap", 0.25, 0.05, False),
 }
+# A wrong estimate can still reach 40 cells where a room corner fits a box corner; then the overlap must be large.
+STRONG = {"inlier_cells": (70.0, 0.25, True), "overlap": (0.45, 0.05, False)}
+GATES = {"num_inliers": 10, "constraint": 0.02, "overlap": 0.05}
 MAX_CHECK_POINTS = 4096  # source points used for the overlap and constraint features
 NORMAL_NEIGHBORS = 12
 
@@ -119,25 +123,39 @@ class Assessor:
         return np.stack([self._normals[int(i)] for i in ref_idx])
 
 
-def confidence_from_features(f: dict[str, float], calibration: dict | None = None) -> float:
-    """The logistic confidence in [0, 1]."""
-    cal = calibration or CALIBRATION
-    x = {"inlier_ratio": f["inlier_ratio"], "log_inliers": np.log1p(f["num_inliers"]),
-         "log_cells": np.log1p(f.get("inlier_cells", 0.0)), "overlap": f["overlap"], "constraint": f["constraint"]}
-    z = cal["bias"] + sum(w * x[k] for k, w in cal["weights"].items())
-    return float(1.0 / (1.0 + np.exp(-z)))
+def _step(x: float, threshold: float, width: float, log_scale: bool) -> float:
+    z = np.log(max(x, 1e-12) / threshold) / width if log_scale else (x - threshold) / width
+    return float(1.0 / (1.0 + np.exp(-np.clip(z, -50, 50))))
 
 
-def failure_reason(f: dict[str, float], confidence: float, calibration: dict | None = None) -> str:
-    """Empty when the estimate passes every gate and the confidence threshold, else the first reason."""
-    cal = calibration or CALIBRATION
+def criterion_scores(f: dict[str, float]) -> dict[str, float]:
+    """Each criterion's smooth step in [0, 1] (0.5 at its threshold)."""
+    scores = {name: _step(f[key], thr, w, log) for name, (key, thr, w, log) in CRITERIA.items()}
+    scores["strong"] = max(_step(f[key], thr, w, log) for key, (thr, w, log) in STRONG.items())
+    return scores
+
+
+def confidence_from_features(f: dict[str, float]) -> float:
+    """The weakest criterion's step, in [0, 1]."""
+    return min(criterion_scores(f).values())
+
+
+REASONS = {
+    "constraint": "the overlapping geometry does not constrain every degree of freedom (a plane, a line or a "
+                  "sphere-like shape; constraint {constraint:.3f})",
+    "agreement": "the correspondences that agree with the estimate come from a small region "
+                 "({inlier_cells:.0f} coarse cells)",
+    "inliers": "only {inlier_ratio:.1%} of the correspondences agree with the estimate",
+    "overlap": "the aligned clouds barely overlap ({overlap:.1%} of the source points)",
+    "strong": "the support is neither wide ({inlier_cells:.0f} coarse cells) nor the overlap large "
+              "({overlap:.1%})",
+}
+
+
+def failure_reason(f: dict[str, float], confidence: float) -> str:
+    """Empty when every criterion passes, else the weakest one in words."""
     if f["num_inliers"] < GATES["num_inliers"]:
         return f"only {int(f['num_inliers'])} correspondences agree with the estimate"
-    if f["overlap"] < GATES["overlap"]:
-        return f"the aligned clouds barely overlap ({f['overlap']:.1%} of the source points)"
-    if f["constraint"] < GATES["constraint"]:
-        return ("the overlapping geometry does not constrain every degree of freedom (a plane, a line or a "
-                f"sphere-like shape; constraint {f['constraint']:.3f})")
-    if confidence < cal["threshold"]:
-        return f"low confidence ({confidence:.2f})"
-    return ""
+    scores = criterion_scores(f)
+    weakest = min(scores, key=scores.get)
+    return "" if scores[weakest] >= 0.5 else REASONS[weakest].format(**f)
