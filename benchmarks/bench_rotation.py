@@ -108,7 +108,7 @@ def synthetic_pairs(kind: str, num: int, cache: Path) -> list[tuple[np.ndarray, 
 def list_pairs(name: str, limit: int | None, synthetic_num: int, cache: Path):
     """The (src, ref, T_gt) pairs of one benchmark list."""
     if name in ("3DMatch", "3DLoMatch"):
-        return load_pairs(name, limit)
+        return [(p.src, p.ref, p.T_gt) for p in load_pairs(name, limit)]
     if name == "KITTI":
         return kitti_pairs(limit)
     num = synthetic_num if limit is None else min(limit, synthetic_num)
