@@ -527,6 +527,56 @@ def _result(best: _Estimate, verdict, log: list[dict], timings: dict, start: flo
         search_rotation=M[:3, :3].copy(), search_log=log, **fit)
 
 
+def default_max_correspondence_distance(cfg: Config) -> float:
+    """Twice the model's input grid (``cfg.pyramid.init_voxel_size``): 5 cm indoor, 0.6 m outdoor (metres).
+
+    On correctly aligned pairs a point's nearest neighbour on the other cloud lies within about one voxel
+    diagonal (1.7 voxels) of it at the model's own grid; twice the voxel keeps those pairs and little more
+    (``benchmarks/bench_refine.py --distances`` prints fitness under the ground truth against the distance).
+    """
+    return _MCD_GRID_FACTOR * cfg.pyramid.init_voxel_size
+
+
+def _check_refine_options(refine: str | None, max_correspondence_distance: float | None) -> None:
+    from .registration.refine import REFINE_METHODS
+
+    if refine is not None and refine not in REFINE_METHODS:
+        raise ConfigError(f"unknown refine '{refine}' (use {', '.join(REFINE_METHODS)} or None)")
+    if max_correspondence_distance is not None and not (np.isfinite(max_correspondence_distance)
+                                                        and max_correspondence_distance > 0):
+        raise ConfigError(f"max_correspondence_distance must be a positive number, got {max_correspondence_distance}")
+
+
+def _fit_and_refine(src: np.ndarray, ref: np.ndarray, transform: np.ndarray, ref_corr: np.ndarray,
+                    src_corr: np.ndarray, d: float, refine: str | None, grid: float, acceptance_radius: float,
+                    timings: dict[str, float]) -> dict[str, Any]:
+    """Refine ``transform`` (when ``refine``), then the Open3D metrics and index correspondences on the
+    input clouds src (M, 3) / ref (N, 3): the RegistrationResult fields that depend on the final transform."""
+    from scipy.spatial import cKDTree
+
+    from .registration.metrics import evaluate_registration
+
+    t0 = time.perf_counter()
+    ref_tree = cKDTree(ref)
+    refinement = None
+    if refine is not None:
+        from .registration.refine import refine as run_refine
+
+        outcome = run_refine(src, ref, transform, d, method=refine, voxel_size=grid, ref_tree=ref_tree)
+        transform, refinement = outcome.transform, outcome.to_dict()
+        timings["refine"] = time.perf_counter() - t0
+        if not outcome.accepted:
+            warnings.warn(outcome.message, stacklevel=3)
+    fitness, rmse, pairs = evaluate_registration(src, ref, d, transform, ref_tree=ref_tree)
+    corr_indices = np.stack([cKDTree(src).query(src_corr)[1], ref_tree.query(ref_corr)[1]], axis=1) \
+        if len(src_corr) else np.zeros((0, 2))
+    inliers, ratio, _ = _fitness(ref_corr, src_corr, transform, acceptance_radius)
+    timings["evaluate"] = time.perf_counter() - t0 - timings.get("refine", 0.0)
+    return dict(transform=transform, fitness=fitness, inlier_rmse=rmse, correspondence_set=pairs,
+                corr_indices=corr_indices.astype(np.int64), inlier_mask=inliers, inlier_ratio=ratio,
+                refinement=refinement)
+
+
 def _unshift(transform: np.ndarray, ref_off: np.ndarray, src_off: np.ndarray) -> np.ndarray:
     """T maps (src - src_off) to (ref - ref_off); return the map from src to ref."""
     out = transform.copy()
