@@ -19,6 +19,9 @@ import numpy as np
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
+# Random-weight test models are never confident: without this every register call would run the full rotation
+# search (28 passes). Tests of the search pass rotation_search explicitly; subprocesses inherit the variable.
+os.environ.setdefault("HYBRIDPOINT_ROTATION_SEARCH", "off")
 SHARED = Path(os.environ.get("HYBRIDPOINT_SHARED", REPO.parent / "shared"))
 PARITY = SHARED / "parity"
 DATA = SHARED / "data"

@@ -156,6 +156,6 @@ def test_rotation_search_recovers_a_street_turned_around():
     assert single.num_hypotheses == 1
     if single.success:
         assert M.kitti_success(T_gt_turned, single.transform, 5.0, 2.0)
-    searched = hybridpoint.register(turned, ref)
+    searched = hybridpoint.register(turned, ref, rotation_search="auto")
     assert searched.success and searched.num_hypotheses > 1, searched.failure_reason
     assert M.kitti_success(T_gt_turned, searched.transform, 5.0, 2.0)

@@ -8,6 +8,7 @@
 
 from __future__ import annotations
 
+import os
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -341,7 +342,7 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
              num_correspondences: int | None = None, estimator: str = "lgr", ransac_iterations: int = 1000,
              seed: int | None = 0, memory_limit: int | str | None = None,
              max_correspondence_distance: float | None = None, refine: str | None = DEFAULT_REFINE,
-             rotation_search: bool | str = "auto", search_space: str | None = None) -> RegistrationResult:
+             rotation_search: bool | str | None = None, search_space: str | None = None) -> RegistrationResult:
     """Register ``src`` onto ``ref``: the rigid transform that maps src into ref.
 
     Args:
@@ -356,9 +357,10 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
         num_correspondences: keep only the N highest-scoring correspondences for the returned set and for
             RANSAC (the paper evaluates with 1000).
         estimator: ``"lgr"`` (default) or ``"ransac"`` over the same correspondences.
-        rotation_search: ``"auto"`` (default): when the first pass is not confident, register rotated copies of
-            the source and keep the most confident result; ``"on"``: always try them all; ``"off"`` / False:
-            the paper's single pass (the reference's computation exactly).
+        rotation_search: ``"auto"``: when the first pass is not confident, register rotated copies of the source
+            and keep the most confident result; ``"on"``: always try them all; ``"off"`` / False: the paper's
+            single pass (the reference's computation exactly). None (default): ``$HYBRIDPOINT_ROTATION_SEARCH``,
+            else ``"auto"``.
         search_space: ``"so3"`` (any rotation; default for indoor models) or ``"yaw"`` (about +z, for
             gravity-aligned LiDAR; default for outdoor models, i.e. an input grid of 10 cm or more).
         memory_limit: refuse (PointCloudError) before building anything when the estimated memory exceeds this
@@ -383,7 +385,8 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
     from .registration import rotation_search as rs
 
     _check_register_options(scale, voxelize, num_correspondences, memory_limit)
-    mode = rs.normalize_mode(rotation_search)
+    mode = rs.normalize_mode(os.environ.get("HYBRIDPOINT_ROTATION_SEARCH", "auto") if rotation_search is None
+                             else rotation_search)
     src, ref = as_points(src, "src"), as_points(ref, "ref")  # read files once
     if model is None:
         model = shipped_model(choose_model(src, ref, scale), device)

@@ -52,8 +52,9 @@ ModelOpt = typer.Option(None, "--model", "-m", help="Shipped model: indoor or ou
 DeviceOpt = typer.Option(None, "--device", help="cpu, cuda, cuda:1 ... (default: CUDA when available).")
 ScaleOpt = typer.Option(1.0, "--scale", help="Multiply coordinates by this first (0.001 for millimetres).")
 RotationSearchOpt = typer.Option(
-    "auto", "--rotation-search", help="auto: when the first pass is not confident, also try the source turned "
-    "(any rotation indoors, yaw steps outdoors) and keep the most confident; on: always; off: one pass (the paper).")
+    None, "--rotation-search", help="auto (default, or $HYBRIDPOINT_ROTATION_SEARCH): when the first pass is not "
+    "confident, also try the source turned (any rotation indoors, yaw steps outdoors) and keep the most confident; "
+    "on: always; off: one pass (the paper).")
 RefineOpt = typer.Option("gicp", "--refine", help="Local refinement after the model: gicp (default), icp "
                          "(point-to-plane) or none (the model's transform as is).")
 
@@ -152,7 +153,7 @@ def register(
     picture: Optional[Path] = typer.Option(None, "--picture", help="Write a before/after .png (the folder must "
                                            "exist)."),
     estimator: str = typer.Option("lgr", help="lgr (default) or ransac over the same correspondences."),
-    rotation_search: str = RotationSearchOpt,
+    rotation_search: Optional[str] = RotationSearchOpt,
     as_json: bool = typer.Option(False, "--json", help="Print a JSON result instead of the matrix."),
     refine: str = RefineOpt,
 ) -> None:
@@ -401,7 +402,7 @@ def register_many(
     device: Optional[str] = DeviceOpt,
     scale: float = ScaleOpt,
     refine: str = RefineOpt,
-    rotation_search: str = RotationSearchOpt,
+    rotation_search: Optional[str] = RotationSearchOpt,
 ) -> None:
     """Register many pairs with one model, one JSON line per pair; rerun to resume after an interruption.
 
@@ -435,7 +436,7 @@ def register_many(
 
 
 def _run_pairs(rows: list[dict], results: Results, done: set, weights, config, model, device,
-               scale: float, refine: str | None = "gicp", rotation_search: str = "auto") -> dict[str, int]:
+               scale: float, refine: str | None = "gicp", rotation_search: str | None = None) -> dict[str, int]:
     from tqdm import tqdm
 
     counts = dict(ok=0, failed=0, errors=0, skipped=0)
