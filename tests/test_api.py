@@ -224,13 +224,11 @@ def test_refine_options(tiny_model, tiny_result):
     from hybridpoint.errors import ConfigError
 
     src, ref, r = tiny_result
-    assert r.refinement is not None and r.refinement["method"] == "gicp" and "refine" in r.timings
+    # A random-weight model is never confident, and only successful estimates are refined.
+    assert not r.success and r.refinement is None and "refine" not in r.timings
     plain = hybridpoint.register(src, ref, tiny_model, refine=None)
     assert plain.refinement is None and not plain.refined and "refine" not in plain.timings
-    if r.refined:  # kept only when at least as good at d
-        assert (r.fitness, -r.inlier_rmse) >= (plain.fitness, -plain.inlier_rmse)
-    else:
-        np.testing.assert_array_equal(r.transform, plain.transform)
+    np.testing.assert_array_equal(r.transform, plain.transform)
     with pytest.raises(ConfigError, match="refine"):
         hybridpoint.register(src, ref, tiny_model, refine="ndt")
     with pytest.raises(ConfigError, match="max_correspondence_distance"):

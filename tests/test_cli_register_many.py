@@ -123,14 +123,14 @@ def test_log_keeps_fragment_ids_from_file_names(weights, tmp_path):
     out = tmp_path / "res.jsonl"
     out.write_text(json.dumps(done_record(tmp_path / "cloud_bin_3.ply", tmp_path / "cloud_bin_7.ply")) + "\n")
     proc = many(tmp_path / "p.csv", out, weights, "--log", tmp_path / "a.log")
-    assert proc.returncode == 0 and "renumbered" not in proc.stderr, proc.stderr
+    assert proc.returncode in (0, 1) and "renumbered" not in proc.stderr, proc.stderr  # 1: random weights
     (entry,) = read_log(tmp_path / "a.log")
     assert (entry.i, entry.j, entry.n) == (3, 7, 8)
     shutil.copy(tmp_path / "cloud_bin_7.ply", tmp_path / "scan_b.ply")
     (tmp_path / "q.csv").write_text("ref,src\ncloud_bin_3.ply,scan_b.ply\n")
     out.write_text(json.dumps(done_record(tmp_path / "cloud_bin_3.ply", tmp_path / "scan_b.ply")) + "\n")
     proc = many(tmp_path / "q.csv", out, weights, "--log", tmp_path / "b.log")
-    assert proc.returncode == 0 and "renumbered" in proc.stderr, proc.stderr
+    assert proc.returncode in (0, 1) and "renumbered" in proc.stderr, proc.stderr
     (entry,) = read_log(tmp_path / "b.log")
     assert (entry.i, entry.j, entry.n) == (0, 1, 2)
 
