@@ -32,7 +32,6 @@ import numpy as np
 
 import hybridpoint
 from hybridpoint.api import default_max_correspondence_distance, shipped_model
-from hybridpoint.data.grid import grid_subsample
 from hybridpoint.data.io import read_points
 from hybridpoint.registration import metrics as M
 from hybridpoint.registration.refine import have_small_gicp, refine

@@ -14,7 +14,7 @@ Ours is ``hybridpoint.register(src, ref, **register_kwargs)`` on the clouds as t
 picks); FPFH + RANSAC is ``compare_baselines.fpfh_methods`` (5 cm voxel indoor, 0.3 m for LiDAR, 100k
 iterations). Rows per (list, rotation, method): n, RR, median RRE / RTE over the successes, s/pair (mean, max)
 and, for ours, how the results' ``success`` flag did: flagged and correct (ok), flagged and wrong (wrong),
-not flagged though correct (missed). ``--negatives`` adds the synthetic pairs that cannot be registered
+not flagged though correct (missed); network passes per pair (mean/max). ``--negatives`` adds the synthetic pairs that cannot be registered
 (``data.synthetic.negatives``): how many of them ours flags successful (should be none).
 
 Usage: python benchmarks/bench_rotation.py [--lists 3DMatch 3DLoMatch KITTI synthetic-indoor synthetic-outdoor]
@@ -174,9 +174,10 @@ def run_ours(src: np.ndarray, ref: np.ndarray, kwargs: dict[str, Any]) -> tuple[
 def result_fields(result: Any) -> dict[str, Any]:
     """The flag and what explains it, from a result before or after issue #12's fields exist."""
     if result is None:
-        return {"flag": False, "confidence": None, "failure_reason": None, "fitness": None, "message": None}
+        return {"flag": False, "confidence": None, "failure_reason": None, "fitness": None, "message": None,
+                "passes": None}
     confidence = getattr(result, "confidence", None)
-    return {"flag": bool(getattr(result, "success", True)),
+    return {"flag": bool(getattr(result, "success", True)), "passes": getattr(result, "num_hypotheses", 1),
             "confidence": None if confidence is None else float(confidence),
             "failure_reason": getattr(result, "failure_reason", None) or None,
             "fitness": float(getattr(result, "fitness", float("nan"))),
@@ -239,7 +240,7 @@ def summarise(records: list[dict[str, Any]]) -> list[str]:
         if r["section"] == "rotation":
             groups.setdefault((r["list"], r["angle"], r["method"]), []).append(r)
     head = (f"{'list':<18}{'rot':>5} {'method':<12}{'n':>4}{'succ':>8}{'RRE':>8}{'RTE':>8}{'s/pair':>8}{'max s':>8}"
-            f"{'ok':>5}{'wrong':>6}{'missed':>7}")
+            f"{'ok':>5}{'wrong':>6}{'missed':>7}{'passes':>8}")
     lines = [head]
     for (name, angle, method), rs in groups.items():
         ok = [r for r in rs if r["correct"]]
@@ -249,9 +250,11 @@ def summarise(records: list[dict[str, Any]]) -> list[str]:
         if method == "ours":
             flags = (sum(r["flag"] and r["correct"] for r in rs), sum(r["flag"] and not r["correct"] for r in rs),
                      sum(not r["flag"] and r["correct"] for r in rs))
-            flag_cells = f"{flags[0]:>5}{flags[1]:>6}{flags[2]:>7}"
+            passes = [r["passes"] for r in rs if r.get("passes") is not None]
+            flag_cells = f"{flags[0]:>5}{flags[1]:>6}{flags[2]:>7}" + (
+                f"{np.mean(passes):>5.1f}/{max(passes):<2d}" if passes else f"{'-':>8}")
         else:
-            flag_cells = f"{'-':>5}{'-':>6}{'-':>7}"
+            flag_cells = f"{'-':>5}{'-':>6}{'-':>7}{'-':>8}"
         lines.append(f"{name:<18}{angle:>4g}° {method:<12}{len(rs):>4}{100 * len(ok) / len(rs):>7.1f}%{med('rre'):>8}"
                      f"{rte:>8}{np.mean(secs):>8.2f}{np.max(secs):>8.2f}" + flag_cells)
     return lines

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -71,3 +73,24 @@ def tiny_checkpoint(path: Path, seed: int = 0) -> Path:
     from hybridpoint.model.checkpoint import create_model, save_checkpoint
 
     return save_checkpoint(create_model(tiny_config(), seed=seed), path)
+
+
+# ------------------------------------------------------------------------------------------------- CLI
+
+
+def run(*args, check_code=None):
+    """``python -m hybridpoint.cli ARGS`` as a user runs it (optionally asserting its exit code)."""
+    proc = subprocess.run([sys.executable, "-m", "hybridpoint.cli", *map(str, args)], capture_output=True, text=True,
+                          timeout=900)  # one tiny registration took 3 min on a loaded 2-core machine
+    if check_code is not None:
+        assert proc.returncode == check_code, (proc.returncode, proc.stdout, proc.stderr)
+    return proc
+
+
+def assert_one_line_error(proc, *needles):
+    assert proc.returncode == 2, (proc.returncode, proc.stdout, proc.stderr)
+    assert "Traceback" not in proc.stderr, proc.stderr
+    lines = [ln for ln in proc.stderr.strip().splitlines() if ln.startswith("hybridpoint: error")]
+    assert len(lines) == 1, proc.stderr
+    for needle in needles:
+        assert needle in lines[0], lines[0]

@@ -334,3 +334,32 @@ def test_devices_the_machine_lacks_are_config_errors():
     if torch.cuda.device_count() < 8:
         with pytest.raises(ConfigError, match="cuda:7"):
             hybridpoint.load_model(device="cuda:7")
+
+
+def _estimate_at(degrees: float, points: np.ndarray):
+    from hybridpoint.api import _Estimate
+    from hybridpoint.registration.rotation_search import rotation_about
+    from scipy.spatial.transform import Rotation
+
+    T = rotation_about(Rotation.from_euler("z", degrees, degrees=True).as_matrix(), points.mean(axis=0))
+    return _Estimate(T, points @ T[:3, :3].T + T[:3, 3], points, np.ones(len(points)), None, "")
+
+
+@pytest.mark.parametrize("rival_confidence, success", [(0.66, False), (0.2, True)])
+def test_a_search_answer_is_judged_against_its_distinct_rivals(rival_confidence, success):
+    """Two passes 180° apart that fit about as well (a symmetric room): the answer is ambiguous, not a success;
+    a same-place pass (3° away) is no rival."""
+    from hybridpoint.api import _against_rivals
+    from hybridpoint.registration.confidence import Assessment
+
+    pts = np.random.default_rng(0).uniform(-2, 2, (200, 3))
+    best, same, flipped = _estimate_at(10.0, pts), _estimate_at(13.0, pts), _estimate_at(190.0, pts)
+    verdict = Assessment(0.72, True, "", {})
+    candidates = [(best, verdict), (same, Assessment(0.71, True, "", {})),
+                  (flipped, Assessment(rival_confidence, rival_confidence >= 0.5, "", {}))]
+    out = _against_rivals(best, verdict, candidates, acceptance_radius=0.1)
+    assert out.success is success and (out.confidence >= 0.5) is success
+    if not success:
+        assert out.failure_reason.startswith("ambiguous") and "180°" in out.failure_reason
+    else:
+        assert out is verdict

@@ -12,26 +12,9 @@ import pytest
 
 from hybridpoint.data.io import write_points
 from tests.conftest import REPO
-from tests.helpers import room_pair, tiny_checkpoint
+from tests.helpers import assert_one_line_error, room_pair, run, tiny_checkpoint
 
 COMMANDS = ["register", "register-many", "evaluate", "evaluate-logs", "train", "visualize", "inspect", "info"]
-
-
-def run(*args, check_code=None):
-    proc = subprocess.run([sys.executable, "-m", "hybridpoint.cli", *map(str, args)], capture_output=True, text=True,
-                          timeout=900)  # one tiny registration took 3 min on a loaded 2-core machine
-    if check_code is not None:
-        assert proc.returncode == check_code, (proc.returncode, proc.stdout, proc.stderr)
-    return proc
-
-
-def assert_one_line_error(proc, *needles):
-    assert proc.returncode == 2, (proc.returncode, proc.stdout, proc.stderr)
-    assert "Traceback" not in proc.stderr, proc.stderr
-    lines = [ln for ln in proc.stderr.strip().splitlines() if ln.startswith("hybridpoint: error")]
-    assert len(lines) == 1, proc.stderr
-    for needle in needles:
-        assert needle in lines[0], lines[0]
 
 
 @pytest.fixture(scope="module")

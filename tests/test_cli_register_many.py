@@ -17,8 +17,7 @@ import pytest
 
 from hybridpoint.data.io import write_points
 from hybridpoint.evaluation.logs import read_log
-from tests.helpers import room_pair, tiny_checkpoint
-from tests.test_cli import assert_one_line_error, run
+from tests.helpers import assert_one_line_error, room_pair, run, tiny_checkpoint
 
 
 @pytest.fixture(scope="module")

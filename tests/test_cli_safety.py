@@ -10,8 +10,7 @@ import pytest
 import torch
 
 from hybridpoint.data.io import write_points
-from tests.helpers import room_pair
-from tests.test_cli import assert_one_line_error, run
+from tests.helpers import assert_one_line_error, room_pair, run
 
 
 class _Payload:

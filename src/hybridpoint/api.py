@@ -25,6 +25,7 @@ from .errors import ConfigError, HybridPointError, PointCloudError
 from .model.checkpoint import load_checkpoint
 from .model.hybridpoint import HybridPoint
 from .geometry import apply_transform, inverse_transform
+from .registration.metrics import correspondence_inliers, evaluate_registration
 
 # Coordinates beyond this (in metres) lose float32 precision; such clouds are shifted before the model.
 _CENTER_BEYOND = 1e3
@@ -69,7 +70,8 @@ class RegistrationResult:
         diagnostics: the criterion's inputs (inlier_ratio, num_inliers, inlier_cells, overlap, constraint).
         num_hypotheses: network passes run (1 without rotation search); search_rotation: (3, 3) the rotation
             of the source (about its centroid) under which the chosen estimate was found; search_log: one dict
-            per pass (its source rotation and angle, transform, confidence, success and criterion inputs).
+            per pass (role: first / follow-up / seed / rival, its source rotation and angle, transform,
+            confidence, success and criterion inputs; rival_margin when a rival capped the confidence).
     """
 
     transform: np.ndarray
@@ -357,8 +359,10 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
         num_correspondences: keep only the N highest-scoring correspondences for the returned set and for
             RANSAC (the paper evaluates with 1000).
         estimator: ``"lgr"`` (default) or ``"ransac"`` over the same correspondences.
-        rotation_search: ``"auto"``: when the first pass is not confident, register rotated copies of the source
-            and keep the most confident result; ``"on"``: always try them all; ``"off"`` / False: the paper's
+        rotation_search: ``"auto"``: when the first pass is not confident, register turned copies of the source
+            (by each pass's own estimate, then by seed rotations; :mod:`.registration.rotation_search`) until one
+            is confident, and keep the most confident result; ``"on"``: run the whole search plan (at most
+            48 passes); ``"off"`` / False: the paper's
             single pass (the reference's computation exactly). None (default): ``$HYBRIDPOINT_ROTATION_SEARCH``,
             else ``"auto"``.
         search_space: ``"so3"`` (any rotation; default for indoor models) or ``"yaw"`` (about +z, for
@@ -428,27 +432,57 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
         return verdict
 
     best_verdict = assess(best)
-    log = [_log_entry(np.eye(3), best, best_verdict)]
-    if mode == "on" or (mode == "auto" and not best_verdict.success):
+    log = [_log_entry(np.eye(3), best, best_verdict, "first")]
+    candidates = [(best, best_verdict)]
+    if mode == "on" or (mode == "auto" and best_verdict.confidence < rs.DECISIVE):
         center = src_pts.astype(np.float64).mean(axis=0)
-        hypotheses = rs.so3_hypotheses(ref_pts, src_pts) if space == "so3" else rs.yaw_hypotheses()
-        for R in hypotheses:
+        seeds = rs.so3_hypotheses(ref_pts, src_pts) if space == "so3" else rs.yaw_hypotheses()
+        plan = rs.SearchPlan(seeds)
+        plan.follow(None if best.failed else best.transform[:3, :3])
+        checking = False
+        while True:
+            if mode == "auto" and best_verdict.success:
+                if best_verdict.confidence >= rs.DECISIVE:
+                    break
+                if not checking:  # a weak success: look for a symmetric rival before settling
+                    plan.check_only(rs.symmetric_alternatives(best.transform[:3, :3], ref_pts, space == "yaw"))
+                    checking = True
+            if (R := plan.next()) is None:
+                break
             M = rs.rotation_about(R, center)
             estimate = run(rs.rotate_source(batch, R, center)).composed(M)
             verdict = assess(estimate)
-            log.append(_log_entry(R, estimate, verdict))
+            log.append(_log_entry(R, estimate, verdict, plan.role))
+            candidates.append((estimate, verdict))
             if verdict.confidence > best_verdict.confidence:
                 best, best_verdict = estimate, verdict
-            if mode == "auto" and best_verdict.success:
-                break
+            plan.follow(None if estimate.failed else estimate.transform[:3, :3])
+        best_verdict = _against_rivals(best, best_verdict, candidates, cfg.fine.acceptance_radius)
     return _result(best, best_verdict, log, timings, start, cfg, ref_off, src_off, scale, src, ref,
                    max_correspondence_distance, refine)
 
 
-def _log_entry(R: np.ndarray, estimate: _Estimate, verdict) -> dict[str, Any]:
+def _against_rivals(best: "_Estimate", verdict, candidates: list, acceptance_radius: float):
+    """``verdict`` capped by its margin over the most confident pass that reached a distinct solution (rotation
+    ``RIVAL_MIN_DEGREES`` away, or its source centroid moved 3 acceptance radii elsewhere)."""
+    from .registration import confidence as C
+    from .registration.rotation_search import angle_between
+
+    centroid = best.src_corr.mean(axis=0) if len(best.src_corr) else np.zeros(3)
+    rival, rival_degrees = 0.0, 0.0
+    for estimate, other in candidates:
+        degrees = angle_between(best.transform[:3, :3], estimate.transform[:3, :3])
+        moved = np.linalg.norm(apply_transform(centroid[None], best.transform)
+                               - apply_transform(centroid[None], estimate.transform))
+        if (degrees >= C.RIVAL_MIN_DEGREES or moved > 3 * acceptance_radius) and other.confidence > rival:
+            rival, rival_degrees = other.confidence, degrees
+    return C.with_rivals(verdict, verdict.confidence - rival, rival_degrees)
+
+
+def _log_entry(R: np.ndarray, estimate: _Estimate, verdict, role: str) -> dict[str, Any]:
     angle = float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0))))
-    return {"rotation": R.tolist(), "angle": angle, "transform": estimate.transform, "confidence": verdict.confidence,
-            "success": verdict.success, **verdict.features}
+    return {"role": role, "rotation": R.tolist(), "angle": angle, "transform": estimate.transform,
+            "confidence": verdict.confidence, "success": verdict.success, **verdict.features}
 
 
 @dataclass
@@ -557,7 +591,6 @@ def _fit_and_refine(src: np.ndarray, ref: np.ndarray, transform: np.ndarray, ref
     input clouds src (M, 3) / ref (N, 3): the RegistrationResult fields that depend on the final transform."""
     from scipy.spatial import cKDTree
 
-    from .registration.metrics import evaluate_registration
 
     t0 = time.perf_counter()
     ref_tree = cKDTree(ref)
@@ -569,11 +602,12 @@ def _fit_and_refine(src: np.ndarray, ref: np.ndarray, transform: np.ndarray, ref
         transform, refinement = outcome.transform, outcome.to_dict()
         timings["refine"] = time.perf_counter() - t0
         if not outcome.accepted:
-            warnings.warn(outcome.message, stacklevel=3)
+            warnings.warn(outcome.message, stacklevel=4)
     fitness, rmse, pairs = evaluate_registration(src, ref, d, transform, ref_tree=ref_tree)
     corr_indices = np.stack([cKDTree(src).query(src_corr)[1], ref_tree.query(ref_corr)[1]], axis=1) \
         if len(src_corr) else np.zeros((0, 2))
-    inliers, ratio, _ = _fitness(ref_corr, src_corr, transform, acceptance_radius)
+    inliers = correspondence_inliers(ref_corr, src_corr, transform, acceptance_radius)
+    ratio = float(inliers.mean()) if len(inliers) else 0.0
     timings["evaluate"] = time.perf_counter() - t0 - timings.get("refine", 0.0)
     return dict(transform=transform, fitness=fitness, inlier_rmse=rmse, correspondence_set=pairs,
                 corr_indices=corr_indices.astype(np.int64), inlier_mask=inliers, inlier_ratio=ratio,
@@ -585,13 +619,3 @@ def _unshift(transform: np.ndarray, ref_off: np.ndarray, src_off: np.ndarray) ->
     out = transform.copy()
     out[:3, 3] = transform[:3, 3] + ref_off - transform[:3, :3] @ src_off
     return out
-
-
-def _fitness(ref_corr: np.ndarray, src_corr: np.ndarray, transform: np.ndarray, radius: float
-             ) -> tuple[np.ndarray, float, float]:
-    if len(ref_corr) == 0:
-        return np.zeros(0, dtype=bool), 0.0, 0.0
-    residuals = np.linalg.norm(ref_corr - apply_transform(src_corr, transform), axis=1)
-    inliers = residuals < radius
-    rmse = float(np.sqrt(np.mean(residuals[inliers] ** 2))) if inliers.any() else 0.0
-    return inliers, float(inliers.mean()), rmse

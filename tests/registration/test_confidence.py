@@ -5,7 +5,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from hybridpoint.registration.confidence import GATES, Assessor, confidence_from_features, failure_reason
+from hybridpoint.registration.confidence import (
+    GATES,
+    RIVAL_MARGIN,
+    Assessment,
+    Assessor,
+    confidence_from_features,
+    failure_reason,
+    with_rivals,
+)
 from tests.helpers import random_transform, room_cloud
 
 
@@ -72,3 +80,28 @@ def test_confidence_is_monotone_in_each_feature():
     weak = {**base, "overlap": 0.1}
     assert confidence_from_features(weak) < 0.5 and "overlap" in failure_reason(weak, 0.0)
     assert failure_reason({**base, "num_inliers": 3.0}, 0.99).startswith("only 3")
+
+
+def test_a_distant_rival_leaves_the_verdict():
+    v = Assessment(0.95, True, "", {"overlap": 0.6})
+    assert with_rivals(v, 0.95 - 0.2, 180.0) is v
+
+
+def test_a_close_rival_makes_a_success_ambiguous():
+    v = Assessment(0.7, True, "", {"overlap": 0.6})
+    out = with_rivals(v, 0.05, 180.0)  # the rival: 0.65
+    assert not out.success and out.confidence < 0.5
+    assert out.failure_reason.startswith("ambiguous") and "180°" in out.failure_reason
+    assert out.features["rival_margin"] == 0.05 and out.features["overlap"] == 0.6
+
+
+def test_a_rival_caps_the_confidence_by_the_margin():
+    v = Assessment(0.9, True, "", {})
+    out = with_rivals(v, 0.3, 90.0)  # the rival: 0.6
+    assert out.success and np.isclose(out.confidence, 0.5 + 0.3 - RIVAL_MARGIN)
+
+
+def test_a_failure_keeps_its_reason():
+    v = Assessment(0.45, False, "the aligned clouds barely overlap", {})
+    out = with_rivals(v, 0.0, 170.0)
+    assert not out.success and out.failure_reason == v.failure_reason and out.confidence <= 0.45

@@ -68,3 +68,61 @@ def test_modes(value, mode):
 def test_bad_mode():
     with pytest.raises(ConfigError, match="rotation_search"):
         rs.normalize_mode("sometimes")
+
+
+def _about_z(degrees: float) -> np.ndarray:
+    return Rotation.from_euler("z", degrees, degrees=True).as_matrix()
+
+
+def test_search_plan_follows_an_estimate_before_the_next_seed():
+    seeds = [_about_z(180.0), _about_z(90.0)]
+    plan = rs.SearchPlan(seeds)
+    plan.follow(_about_z(40.0))  # the first pass's estimate
+    assert np.allclose(plan.next(), _about_z(40.0))
+    plan.follow(None)  # that pass failed: on to the seeds
+    assert np.allclose(plan.next(), _about_z(180.0))
+    plan.follow(_about_z(180.0 + 3.0))  # barely moved: within revisit_degrees of a tried rotation
+    assert np.allclose(plan.next(), _about_z(90.0))
+    assert plan.next() is None
+
+
+def test_search_plan_skips_seeds_near_tried_rotations_and_limits_chains():
+    plan = rs.SearchPlan([_about_z(45.0), _about_z(120.0)], max_followups=2, revisit_degrees=10.0)
+    plan.follow(_about_z(50.0))
+    assert np.allclose(plan.next(), _about_z(50.0))
+    plan.follow(_about_z(70.0))
+    assert np.allclose(plan.next(), _about_z(70.0))
+    plan.follow(_about_z(100.0))  # a third follow-up exceeds max_followups
+    assert np.allclose(plan.next(), _about_z(120.0))  # 45° is within 10° of the tried 50°: skipped
+    assert plan.next() is None
+
+
+def test_search_plan_stops_at_max_passes():
+    plan = rs.SearchPlan([_about_z(a) for a in range(20, 360, 20)], max_passes=5)
+    tried = [plan.next() for _ in range(10)]
+    assert sum(R is not None for R in tried) == 4  # the first pass counts
+
+
+def test_angle_between():
+    assert np.isclose(rs.angle_between(_about_z(10.0), _about_z(-25.0)), 35.0)
+
+
+def test_symmetric_alternatives_are_half_turns_about_the_reference_axes():
+    rng = np.random.default_rng(0)
+    ref = rng.normal(size=(2000, 3)) * [3.0, 2.0, 0.5]  # principal axes x, y, z
+    R = Rotation.from_rotvec([0.2, -0.4, 1.0]).as_matrix()
+    alts = rs.symmetric_alternatives(R, ref)
+    assert len(alts) == 3 and all(_is_rotation(A) for A in alts)
+    for A in alts:
+        half = A @ R.T
+        assert np.isclose(rs.angle_between(np.eye(3), half), 180.0)
+    axes = sorted(int(np.argmax(np.abs(Rotation.from_matrix(A @ R.T).as_rotvec()))) for A in alts)
+    assert axes == [0, 1, 2]
+    (yaw,) = rs.symmetric_alternatives(R, ref, vertical_only=True)
+    np.testing.assert_allclose(yaw @ R.T, np.diag([-1.0, -1.0, 1.0]), atol=1e-12)
+
+
+def test_search_plan_check_only_replaces_the_seeds():
+    plan = rs.SearchPlan([_about_z(90.0), _about_z(180.0)])
+    plan.check_only([_about_z(270.0)])
+    assert np.allclose(plan.next(), _about_z(270.0)) and plan.next() is None

@@ -25,6 +25,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ..geometry import apply_transform
+from .metrics import correspondence_inliers
 
 # Each criterion is a smooth step that is 0.5 at its threshold: ``(feature, threshold, width, log_scale)``.
 # ``confidence`` is the weakest step, so ``success`` (confidence >= 0.5) needs every criterion to pass. Chosen on
@@ -79,7 +80,7 @@ class Assessor:
         """The criterion's inputs for ``transform`` (4, 4) src → ref and the (C, 3) correspondences."""
         inliers, ratio, cells = 0, 0.0, 0
         if len(ref_corr):
-            good = np.linalg.norm(ref_corr - apply_transform(src_corr, transform), axis=1) < self.acceptance_radius
+            good = correspondence_inliers(ref_corr, src_corr, transform, self.acceptance_radius)
             inliers, ratio = int(np.count_nonzero(good)), float(good.mean())
             cells = len(np.unique(np.floor(ref_corr[good] / self.cell).astype(np.int64), axis=0))
         moved = apply_transform(self.src, transform)
@@ -159,3 +160,24 @@ def failure_reason(f: dict[str, float], confidence: float) -> str:
     scores = criterion_scores(f)
     weakest = min(scores, key=scores.get)
     return "" if scores[weakest] >= 0.5 else REASONS[weakest].format(**f)
+
+
+# A rival closer than this to the answer is the same solution, not a competitor.
+RIVAL_MIN_DEGREES = 15.0
+RIVAL_MARGIN = 0.15
+
+
+def with_rivals(verdict: Assessment, margin_over_rival: float, rival_degrees: float) -> Assessment:
+    """``verdict`` with its confidence capped at ``0.5 + margin_over_rival - RIVAL_MARGIN``: an answer whose best
+    distinct rival (``rival_degrees`` away) is within ``RIVAL_MARGIN`` of its confidence is not a success."""
+    cap = 0.5 + margin_over_rival - RIVAL_MARGIN
+    if cap >= verdict.confidence:
+        return verdict
+    confidence = max(0.0, cap)
+    success = verdict.success and confidence >= 0.5
+    reason = verdict.failure_reason
+    if verdict.success and not success:
+        reason = (f"ambiguous: an estimate {rival_degrees:.0f}° away fits almost as well (confidence "
+                  f"{verdict.confidence - margin_over_rival:.2f} against {verdict.confidence:.2f}), as in a "
+                  "symmetric scene")
+    return Assessment(confidence, success, reason, {**verdict.features, "rival_margin": margin_over_rival})

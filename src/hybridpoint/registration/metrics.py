@@ -59,6 +59,14 @@ def isotropic_transform_error(T_gt: ArrayLike, T_est: ArrayLike) -> tuple[float,
     return relative_rotation_error(T_gt, T_est), relative_translation_error(T_gt, T_est)
 
 
+def correspondence_inliers(ref_corr: ArrayLike, src_corr: ArrayLike, T: ArrayLike, radius: float) -> np.ndarray:
+    """(C,) bool: ``|ref - T src| < radius`` (strict, as the reference) for (C, 3) correspondences and (4, 4) T."""
+    ref_corr, src_corr = _f64(ref_corr), _f64(src_corr)
+    if len(ref_corr) == 0:
+        return np.zeros(0, dtype=bool)
+    return np.linalg.norm(ref_corr - apply_transform(src_corr, _f64(T)), axis=1) < radius
+
+
 def inlier_ratio(ref_corr: ArrayLike, src_corr: ArrayLike, T_gt: ArrayLike, radius: float) -> float:
     """IR: fraction of correspondences with ``|ref - T_gt src| < radius`` (strict, as the reference).
 
@@ -70,11 +78,8 @@ def inlier_ratio(ref_corr: ArrayLike, src_corr: ArrayLike, T_gt: ArrayLike, radi
     Returns:
         IR in [0, 1]; 0.0 when there is no correspondence.
     """
-    ref_corr, src_corr = _f64(ref_corr), _f64(src_corr)
-    if len(ref_corr) == 0:
-        return 0.0
-    residuals = np.linalg.norm(ref_corr - apply_transform(src_corr, _f64(T_gt)), axis=1)
-    return float(np.mean(residuals < radius))
+    inliers = correspondence_inliers(ref_corr, src_corr, T_gt, radius)
+    return float(inliers.mean()) if len(inliers) else 0.0
 
 
 def point_inlier_ratio(

@@ -2,11 +2,24 @@
 confident result.
 
 The learned features are not rotation invariant: a model tolerates source rotations up to some angle around
-those it was trained on. The hypotheses cover the rotations a model cannot assume away: any rotation (SO(3):
-the 24 rotations of the cube group, at most 62° from any rotation, after the 4 that align the clouds' principal
-axes) or, for gravity-aligned LiDAR, yaw steps about the up axis. The pyramid (grid levels, neighbours, hybrid
-nodes) is computed once: radius neighbourhoods and ISS saliency do not depend on the orientation, so only the
-source coordinates are rotated, about the source centroid, before the network runs again.
+those it was trained on. Two things widen that:
+
+* **Follow-ups.** A pass that is not confident is often roughly right in rotation (tens of degrees off), and the
+  model is at its best on a source already facing the reference. So the source is turned by the pass's own
+  estimate and registered again, up to ``max_followups`` times, while the estimate keeps moving to rotations
+  not tried yet.
+* **Seeds.** Where a chain of follow-ups does not converge, the next one starts from a rotation that covers what
+  the model cannot assume away: any rotation (SO(3): the 4 rotations that align the clouds' principal axes,
+  then the 24 of the cube group, at most 62° from any rotation) or, for gravity-aligned LiDAR, yaw steps about
+  the up axis.
+* **Rivals.** Rooms and streets are often nearly symmetric, and a half-turned source can fit almost as well as
+  the right one. A success short of ``DECISIVE`` confidence is therefore checked against its half-turns about
+  the reference's principal axes (``symmetric_alternatives``), and the answer's confidence is capped by its
+  margin over the best distinct rival (``confidence.with_rivals``).
+
+The pyramid (grid levels, neighbours, hybrid nodes) is computed once: radius neighbourhoods and ISS saliency do
+not depend on the orientation, so only the source coordinates are rotated, about the source centroid, before
+the network runs again.
 """
 
 from __future__ import annotations
@@ -18,6 +31,7 @@ import torch
 from scipy.spatial.transform import Rotation
 
 MODES = ("auto", "on", "off")
+DECISIVE = 0.9  # "auto" stops at the first estimate this confident; a weaker success is checked against rivals
 
 
 def normalize_mode(rotation_search: Any) -> str:
@@ -73,6 +87,18 @@ def so3_hypotheses(ref: np.ndarray, src: np.ndarray, grid: str = "cube") -> list
     return principal_axes_rotations(ref, src) + _farthest_first(group)
 
 
+def symmetric_alternatives(R: np.ndarray, ref: np.ndarray, vertical_only: bool = False) -> list[np.ndarray]:
+    """(3, 3) rotations that turn a source already turned by R half a turn further, about each principal axis of
+    ``ref`` (N, 3) (or only about +z, for gravity-aligned LiDAR): where symmetric scenes put a rival fit."""
+    if vertical_only:
+        axes = [np.array([0.0, 0.0, 1.0])]
+    else:
+        q = np.asarray(ref, dtype=np.float64)
+        q = q - q.mean(axis=0)
+        axes = list(np.linalg.eigh(q.T @ q)[1].T)
+    return [Rotation.from_rotvec(np.pi * a).as_matrix() @ R for a in axes]
+
+
 def yaw_hypotheses(step_degrees: float = 45.0) -> list[np.ndarray]:
     """(3, 3) rotations about +z by multiples of ``step_degrees`` (identity excluded), farthest first."""
     angles = np.arange(step_degrees, 360.0 - 1e-9, step_degrees)
@@ -98,3 +124,54 @@ def rotate_source(batch: dict, R: np.ndarray, center: np.ndarray) -> dict:
         src = (level_points[n_ref:] - c) @ Rt.T + c
         points.append(torch.cat([level_points[:n_ref], src], dim=0))
     return {**batch, "points": points}
+
+
+def angle_between(A: np.ndarray, B: np.ndarray) -> float:
+    """Degrees of the rotation that turns (3, 3) rotation A into B."""
+    c = (np.trace(A.T @ B) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+
+
+class SearchPlan:
+    """Which source rotation to register next: the follow-up of the last pass, else the next seed.
+
+    ``next()`` returns a (3, 3) rotation (the source is turned by it about its centroid) or None when the plan is
+    spent, and sets ``role`` to ``"follow-up"``, ``"seed"`` or ``"rival"``; ``follow(R)`` reports the rotation
+    estimated by the pass just run (None if it failed). A rotation within ``revisit_degrees`` of one already
+    tried is skipped, so chains that reach the same place stop there.
+    """
+
+    def __init__(self, seeds: list[np.ndarray], max_followups: int = 3, revisit_degrees: float = 8.0,
+                 max_passes: int = 48):
+        self._seeds = list(seeds)
+        self._tried: list[np.ndarray] = [np.eye(3)]
+        self._depth = 0
+        self._followup: np.ndarray | None = None
+        self.max_followups, self.revisit_degrees, self.max_passes = max_followups, revisit_degrees, max_passes
+        self.role, self._seed_role = "first", "seed"
+
+    def _new(self, R: np.ndarray) -> bool:
+        return all(angle_between(R, T) >= self.revisit_degrees for T in self._tried)
+
+    def check_only(self, rotations: list[np.ndarray]) -> None:
+        """Replace the remaining seeds by ``rotations``, the rivals of a weak success (follow-ups still apply)."""
+        self._seeds, self._seed_role = list(rotations), "rival"
+
+    def follow(self, estimated: np.ndarray | None) -> None:
+        if estimated is not None and self._depth < self.max_followups and self._new(estimated):
+            self._followup = estimated
+
+    def next(self) -> np.ndarray | None:
+        if len(self._tried) >= self.max_passes:
+            return None
+        if self._followup is not None:
+            R, self._followup = self._followup, None
+            self._depth, self.role = self._depth + 1, "follow-up"
+        else:
+            while self._seeds and not self._new(self._seeds[0]):
+                self._seeds.pop(0)
+            if not self._seeds:
+                return None
+            R, self._depth, self.role = self._seeds.pop(0), 0, self._seed_role
+        self._tried.append(R)
+        return R

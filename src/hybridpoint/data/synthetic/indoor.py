@@ -564,6 +564,20 @@ def _key_frames(poses: np.ndarray, n: int = 4) -> np.ndarray:
 # ---------------------------------------------------------------------------------------------- pairs
 
 
+def render_apartment_fragment(rng: np.random.Generator, cfg: IndoorConfig
+                              ) -> tuple[Scene, Layout, np.ndarray | None, np.ndarray | None]:
+    """One fresh apartment and one fragment rendered in it: (scene, layout, fragment (N, 3) in its first camera's
+    frame, the (K, 4, 4) camera poses fused). Poses None: no trajectory was found (nothing rendered); fragment
+    None: its point count is outside ``cfg.point_range``."""
+    scene, layout = make_apartment(rng, cfg)
+    try:
+        poses = _screened_trajectory(rng, scene, layout, cfg)
+    except ConfigError:
+        return scene, layout, None, None
+    frag, k = fuse_fragment(*render_frames(scene, poses, cfg, rng), cfg)
+    return scene, layout, (frag if _count_ok(len(frag), cfg) else None), poses[:k]
+
+
 def make_indoor_pair(seed: int | tuple[int, ...], overlap_range: tuple[float, float] = (0.3, 1.0),
                      config: IndoorConfig | None = None) -> SyntheticPair:
     """A 3DMatch-like pair (ref = fragment A, src = fragment B), bitwise reproducible from ``seed``.
@@ -578,16 +592,10 @@ def make_indoor_pair(seed: int | tuple[int, ...], overlap_range: tuple[float, fl
     rng = np.random.default_rng(seed)
     renders = 0
     for attempt in range(cfg.max_attempts):
-        scene, layout = make_apartment(rng, cfg)
-        try:
-            poses_a = _screened_trajectory(rng, scene, layout, cfg)
-        except ConfigError:
+        scene, layout, frag_a, poses_a = render_apartment_fragment(rng, cfg)
+        renders += poses_a is not None
+        if frag_a is None or poses_a is None:
             continue
-        frag_a, k = fuse_fragment(*render_frames(scene, poses_a, cfg, rng), cfg)
-        renders += 1
-        if not _count_ok(len(frag_a), cfg):
-            continue
-        poses_a = poses_a[:k]
         world_a = apply_transform(frag_a, poses_a[0])
         coarse_a = world_a[grid_first(world_a, 0.1)]
         margin = min(0.05, 0.25 * (hi - lo))  # aim inside the range: estimates err by ~0.05

@@ -31,7 +31,7 @@ from scipy.spatial.transform import Rotation
 
 from ...errors import ConfigError
 from ...geometry import apply_transform, make_pose
-from .indoor import IndoorConfig, _count_ok, _screened_trajectory, fuse_fragment, make_apartment, render_frames
+from .indoor import IndoorConfig, render_apartment_fragment
 from .outdoor import OutdoorConfig, make_street, render_scan, scan_pose, voxelize_scan
 from .scenes import SceneBuilder, rot_z
 
@@ -143,13 +143,8 @@ def _box_surface(rng: np.random.Generator) -> np.ndarray:
 def _room_fragment(rng: np.random.Generator, cfg: IndoorConfig) -> np.ndarray:
     """(N, 3) one rendered 3DMatch-like fragment of a fresh apartment, in its first camera's frame."""
     for _ in range(cfg.max_attempts):
-        scene, layout = make_apartment(rng, cfg)
-        try:
-            poses = _screened_trajectory(rng, scene, layout, cfg)
-        except ConfigError:
-            continue
-        frag, _ = fuse_fragment(*render_frames(scene, poses, cfg, rng), cfg)
-        if _count_ok(len(frag), cfg):
+        frag = render_apartment_fragment(rng, cfg)[2]
+        if frag is not None:
             return frag
     raise ConfigError(f"no indoor fragment within point_range {cfg.point_range} after {cfg.max_attempts} scenes")
 
