@@ -69,6 +69,16 @@ def room_pair(seed: int = 0):
     return src, ref, T
 
 
+def write_room_pair(directory: Path, seed: int = 0):
+    """``room_pair(seed)`` written as ``directory/src.ply`` and ``directory/ref.ply``; returns (src, ref, T_ref_src)."""
+    from hybridpoint.data.io import write_points
+
+    src, ref, T = room_pair(seed)
+    write_points(directory / "src.ply", src)
+    write_points(directory / "ref.ply", ref)
+    return src, ref, T
+
+
 def tiny_checkpoint(path: Path, seed: int = 0) -> Path:
     from hybridpoint.model.checkpoint import create_model, save_checkpoint
 

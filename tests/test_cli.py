@@ -12,7 +12,7 @@ import pytest
 
 from hybridpoint.data.io import write_points
 from tests.conftest import REPO
-from tests.helpers import assert_one_line_error, room_pair, run, tiny_checkpoint
+from tests.helpers import assert_one_line_error, room_pair, run, tiny_checkpoint, write_room_pair
 
 COMMANDS = ["register", "register-many", "evaluate", "evaluate-logs", "train", "visualize", "inspect", "info"]
 
@@ -20,9 +20,7 @@ COMMANDS = ["register", "register-many", "evaluate", "evaluate-logs", "train", "
 @pytest.fixture(scope="module")
 def files(tmp_path_factory):
     d = tmp_path_factory.mktemp("cli")
-    src, ref, T = room_pair(0)
-    write_points(d / "src.ply", src)
-    write_points(d / "ref.ply", ref)
+    _, ref, T = write_room_pair(d)
     np.savetxt(d / "T.txt", T)
     tiny_checkpoint(d / "tiny.safetensors")
     (d / "empty.ply").write_bytes(b"")

@@ -9,8 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from hybridpoint.data.io import write_points
-from tests.helpers import assert_one_line_error, room_pair, run
+from tests.helpers import assert_one_line_error, run, write_room_pair
 
 
 class _Payload:
@@ -24,9 +23,7 @@ class _Payload:
 @pytest.fixture(scope="module")
 def hostile(tmp_path_factory):
     d = tmp_path_factory.mktemp("hostile")
-    src, ref, _ = room_pair(0)
-    write_points(d / "src.ply", src)
-    write_points(d / "ref.ply", ref)
+    write_room_pair(d)
     torch.save({"points": np.random.rand(100, 3), "x": _Payload(d / "marker")}, d / "evil.pth")
     with open(d / "evil.pkl", "wb") as f:
         pickle.dump([{"scene_name": "a", "x": _Payload(d / "marker")}], f)

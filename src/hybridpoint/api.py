@@ -25,7 +25,7 @@ from .errors import ConfigError, HybridPointError, PointCloudError
 from .model.checkpoint import load_checkpoint
 from .model.hybridpoint import HybridPoint
 from .geometry import apply_transform, inverse_transform
-from .registration.metrics import correspondence_inliers, evaluate_registration
+from .registration.metrics import correspondence_inliers, evaluate_registration, relative_rotation_error
 
 # Coordinates beyond this (in metres) lose float32 precision; such clouds are shifted before the model.
 _CENTER_BEYOND = 1e3
@@ -466,12 +466,11 @@ def _against_rivals(best: "_Estimate", verdict, candidates: list, acceptance_rad
     """``verdict`` capped by its margin over the most confident pass that reached a distinct solution (rotation
     ``RIVAL_MIN_DEGREES`` away, or its source centroid moved 3 acceptance radii elsewhere)."""
     from .registration import confidence as C
-    from .registration.rotation_search import angle_between
 
     centroid = best.src_corr.mean(axis=0) if len(best.src_corr) else np.zeros(3)
     rival, rival_degrees = 0.0, 0.0
     for estimate, other in candidates:
-        degrees = angle_between(best.transform[:3, :3], estimate.transform[:3, :3])
+        degrees = relative_rotation_error(best.transform, estimate.transform)
         moved = np.linalg.norm(apply_transform(centroid[None], best.transform)
                                - apply_transform(centroid[None], estimate.transform))
         if (degrees >= C.RIVAL_MIN_DEGREES or moved > 3 * acceptance_radius) and other.confidence > rival:
@@ -480,9 +479,9 @@ def _against_rivals(best: "_Estimate", verdict, candidates: list, acceptance_rad
 
 
 def _log_entry(R: np.ndarray, estimate: _Estimate, verdict, role: str) -> dict[str, Any]:
-    angle = float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0))))
-    return {"role": role, "rotation": R.tolist(), "angle": angle, "transform": estimate.transform,
-            "confidence": verdict.confidence, "success": verdict.success, **verdict.features}
+    return {"role": role, "rotation": R.tolist(), "angle": relative_rotation_error(np.eye(3), R),
+            "transform": estimate.transform, "confidence": verdict.confidence, "success": verdict.success,
+            **verdict.features}
 
 
 @dataclass
@@ -590,7 +589,6 @@ def _fit_and_refine(src: np.ndarray, ref: np.ndarray, transform: np.ndarray, ref
     """Refine ``transform`` (when ``refine``), then the Open3D metrics and index correspondences on the
     input clouds src (M, 3) / ref (N, 3): the RegistrationResult fields that depend on the final transform."""
     from scipy.spatial import cKDTree
-
 
     t0 = time.perf_counter()
     ref_tree = cKDTree(ref)

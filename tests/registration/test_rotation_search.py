@@ -103,8 +103,10 @@ def test_search_plan_stops_at_max_passes():
     assert sum(R is not None for R in tried) == 4  # the first pass counts
 
 
-def test_angle_between():
-    assert np.isclose(rs.angle_between(_about_z(10.0), _about_z(-25.0)), 35.0)
+def test_revisit_distance_is_the_angle_between_rotations():
+    from hybridpoint.registration.metrics import relative_rotation_error
+
+    assert np.isclose(relative_rotation_error(_about_z(10.0), _about_z(-25.0)), 35.0)
 
 
 def test_symmetric_alternatives_are_half_turns_about_the_reference_axes():
@@ -115,7 +117,7 @@ def test_symmetric_alternatives_are_half_turns_about_the_reference_axes():
     assert len(alts) == 3 and all(_is_rotation(A) for A in alts)
     for A in alts:
         half = A @ R.T
-        assert np.isclose(rs.angle_between(np.eye(3), half), 180.0)
+        assert np.isclose(np.degrees(Rotation.from_matrix(half).magnitude()), 180.0)
     axes = sorted(int(np.argmax(np.abs(Rotation.from_matrix(A @ R.T).as_rotvec()))) for A in alts)
     assert axes == [0, 1, 2]
     (yaw,) = rs.symmetric_alternatives(R, ref, vertical_only=True)

@@ -30,6 +30,8 @@ import numpy as np
 import torch
 from scipy.spatial.transform import Rotation
 
+from .metrics import relative_rotation_error
+
 MODES = ("auto", "on", "off")
 DECISIVE = 0.9  # "auto" stops at the first estimate this confident; a weaker success is checked against rivals
 
@@ -126,12 +128,6 @@ def rotate_source(batch: dict, R: np.ndarray, center: np.ndarray) -> dict:
     return {**batch, "points": points}
 
 
-def angle_between(A: np.ndarray, B: np.ndarray) -> float:
-    """Degrees of the rotation that turns (3, 3) rotation A into B."""
-    c = (np.trace(A.T @ B) - 1.0) / 2.0
-    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
-
-
 class SearchPlan:
     """Which source rotation to register next: the follow-up of the last pass, else the next seed.
 
@@ -151,7 +147,8 @@ class SearchPlan:
         self.role, self._seed_role = "first", "seed"
 
     def _new(self, R: np.ndarray) -> bool:
-        return all(angle_between(R, T) >= self.revisit_degrees for T in self._tried)
+        tried = np.stack(self._tried)  # (K, 3, 3)
+        return bool(np.min(relative_rotation_error(tried, np.broadcast_to(R, tried.shape))) >= self.revisit_degrees)
 
     def check_only(self, rotations: list[np.ndarray]) -> None:
         """Replace the remaining seeds by ``rotations``, the rivals of a weak success (follow-ups still apply)."""
