@@ -3,8 +3,10 @@
 Every pass of a full rotation search (``rotation_search="on"``) on held-out synthetic pairs, turned by known
 rotations, is one labelled estimate: correct or not against the ground truth. Synthetic negatives (planes,
 lines, spheres, non-overlapping halves, unrelated scenes; every estimate wrong) add the cases that must never
-pass. ``collect`` writes one JSON line per estimate; ``fit`` fits the logistic confidence and the gates so that
-no negative passes, and prints the coefficients to put into ``confidence.CALIBRATION``.
+pass. ``collect`` writes one JSON line per estimate; ``fit`` prints how the shipped criterion
+(``confidence.confidence_from_features``, the single-pass scale) separates them at 0.5 (a first pass) and at
+``confidence.SEARCH_BAR`` (a search pass), how each feature separates them, and a monotone logistic fit for
+comparison.
 
     python benchmarks/calibrate_confidence.py collect --kind indoor --pairs 6 --out runs/calib/indoor.jsonl
     python benchmarks/calibrate_confidence.py fit runs/calib/indoor.jsonl runs/calib/outdoor.jsonl
@@ -22,6 +24,7 @@ from scipy.optimize import minimize
 from scipy.spatial.transform import Rotation
 
 import hybridpoint
+from hybridpoint.registration.confidence import SEARCH_BAR, confidence_from_features
 from hybridpoint.registration.metrics import isotropic_transform_error, rmse_src
 from hybridpoint.registration.rotation_search import rotation_about
 from hybridpoint.training.shipped import held_out_pairs
@@ -78,8 +81,8 @@ def collect(args: argparse.Namespace) -> None:
             for entry in result.search_log:
                 T = np.asarray(entry["transform"]) @ M  # the estimate for the unturned source
                 ok = False if T_gt is None else correct(args.kind, src, T_gt, T)
-                row = {k: entry[k] for k in ("angle", "confidence", "inlier_ratio", "num_inliers", "inlier_cells",
-                                              "overlap", "constraint")}
+                row = {k: entry[k] for k in ("role", "angle", "confidence", "inlier_ratio", "num_inliers",
+                                              "inlier_cells", "overlap", "constraint")}
                 row.update(kind=args.kind, case=case, turn=angle, hypothesis_angle=row.pop("angle"), correct=ok,
                            negative=T_gt is None)
                 row["angle"] = angle
@@ -100,6 +103,11 @@ def fit(args: argparse.Namespace) -> None:
     neg = np.array([r["negative"] for r in rows])
     print(f"{len(rows)} estimates: {int(y.sum())} correct, {int((1 - y).sum())} wrong "
           f"({int(neg.sum())} from negative pairs)")
+    shipped = np.array([confidence_from_features(r) for r in rows])
+    for name, bar in (("first pass", 0.5), ("search pass", SEARCH_BAR)):
+        print(f"shipped criterion >= {bar} ({name}): correct flagged {int(((shipped >= bar) & (y > 0)).sum())}/"
+              f"{int(y.sum())}, wrong flagged {int(((shipped >= bar) & (y == 0)).sum())}, max wrong "
+              f"{shipped[y == 0].max() if (y == 0).any() else 0.0:.3f}")
     mu, sd = X.mean(0), X.std(0) + 1e-12
     Z = (X - mu) / sd
     weight = np.where(y > 0, 1.0, args.negative_weight)

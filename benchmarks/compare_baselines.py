@@ -83,8 +83,9 @@ def load_pairs(name: str, max_pairs: int | None) -> list[Pair]:
     return pairs[:max_pairs]
 
 
-def our_method(weights: str | None, config: str | None, kitti: bool) -> tuple[Method | None, str]:
-    """Our model as a Method, or None and the reason it is skipped."""
+def our_method(weights: str | None, config: str | None, kitti: bool, **register_kwargs) -> tuple[Method | None, str]:
+    """Our model as a Method (``hybridpoint.register`` with ``register_kwargs``; none: the default call), or None
+    and the reason it is skipped."""
     import hybridpoint
 
     try:
@@ -96,7 +97,7 @@ def our_method(weights: str | None, config: str | None, kitti: bool) -> tuple[Me
         if kitti:
             src, ref = (grid_subsample(p.astype(np.float32), np.array([len(p)]), KITTI_INPUT_VOXEL)[0].astype(np.float64)
                         for p in (src, ref))
-        result = hybridpoint.register(src, ref, model, voxelize=False)
+        result = hybridpoint.register(src, ref, model, voxelize=False, **register_kwargs)
         return result.transform, result.ref_corr_points, result.src_corr_points
 
     return run, ""

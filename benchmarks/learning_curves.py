@@ -1,11 +1,11 @@
 """Learning curves of a training run: loss per step, and registration recall per checkpoint snapshot.
 
 For every ``RUN/snapshots/*.safetensors`` (copies of ``RUN/last/model.safetensors`` taken while training; the
-step is read from the file's metadata) and ``RUN/last``: recalls on held-out synthetic pairs (``--val-pairs`` pairs
-of seed 9000, never trained on) and on real data, evaluation only, as ``compare_baselines.py`` measures them —
-indoor: ``synthetic_val_rmse_recall`` (RMSE < 0.2 m; synthetic pairs have no gt.info) and for the 3DMatch /
-3DLoMatch mini lists ``*_RR`` (the official gt.info criterion on their non-consecutive pairs, per scene) and
-``*_rmse_recall`` (RMSE < 0.2 m, all pairs); outdoor: ``synthetic_val_RR`` and ``KITTI_RR`` (KITTI's RR:
+step is read from the file's metadata) and ``RUN/last``: recalls of the model's own single pass (no rotation
+search, no refinement) on held-out synthetic pairs (``--val-pairs`` pairs of seed 9000, never trained on) and on
+real data, evaluation only, as ``compare_baselines.py`` measures them — indoor: ``synthetic_val_rmse_recall``
+(RMSE < 0.2 m; synthetic pairs have no gt.info) and for the 3DMatch / 3DLoMatch mini lists ``*_RR`` (the official
+gt.info criterion on their non-consecutive pairs, per scene) and ``*_rmse_recall`` (RMSE < 0.2 m, all pairs); outdoor: ``synthetic_val_RR`` and ``KITTI_RR`` (KITTI's RR:
 RRE < 5°, RTE < 2 m; the KITTI-format scans, frame 0 vs 2-5). Appends to ``OUT/curves.csv`` (steps already there
 are not evaluated again; older files, whose ``*_RR`` columns held the RMSE recall, are renamed on reading) and
 draws ``OUT/curves.png`` (smoothed training losses and the recalls). ``--replot`` only redraws the PNG from
@@ -123,7 +123,8 @@ def main() -> None:
     if not args.replot:
         evaluate_snapshots(args, runs, history, done)
     write_table(table, [done[s] for s in sorted(done)], args.kind)
-    plot(history, [done[s] for s in sorted(done)], args.out / "curves.png", args.kind)
+    plot(history, [done[s] for s in sorted(done)], args.out / "curves.png", args.kind,
+         [offset for _, offset in runs if offset > 0])
     print(f"wrote {table} and {args.out / 'curves.png'}")
 
 
@@ -156,7 +157,8 @@ def evaluate_snapshots(args: argparse.Namespace, runs: list[tuple[Path, int]], h
         if step in done:
             continue
         t0 = time.perf_counter()
-        method, why = our_method(str(snaps[step]), None, args.kind == "outdoor")
+        # The model's own estimate, as the earliest snapshots were measured: one pass, no search, no refinement.
+        method, why = our_method(str(snaps[step]), None, args.kind == "outdoor", rotation_search=False, refine=None)
         if method is None:
             print(f"step {step}: skipped ({why})")
             continue
@@ -174,7 +176,8 @@ def evaluate_snapshots(args: argparse.Namespace, runs: list[tuple[Path, int]], h
         print("  ".join(f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}" for k, v in row.items()), flush=True)
 
 
-def plot(train: list[dict], rows: list[dict], path: Path, kind: str) -> None:
+def plot(train: list[dict], rows: list[dict], path: Path, kind: str, starts: list[int] = ()) -> None:
+    """Losses and recalls against the step; a dotted line where each continuing run (``starts``) begins."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -195,6 +198,11 @@ def plot(train: list[dict], rows: list[dict], path: Path, kind: str) -> None:
         vals = [float(r[key]) if r.get(key) not in (None, "") else np.nan for r in rows]
         if np.isfinite(vals).any():
             b.plot(steps, vals, marker="o", linestyle="-" if key.endswith("_RR") else "--", label=label(key, kind))
+    for start in starts:
+        for ax in (a, b):
+            ax.axvline(start, color="grey", linestyle=":", linewidth=1)
+        a.annotate("continued", (start, 1.0), xycoords=("data", "axes fraction"), xytext=(3, -12),
+                   textcoords="offset points", fontsize=8, color="grey")
     b.set_ylim(-0.02, 1.02)
     b.set_xlabel("step")
     b.set_title("recall per checkpoint", fontsize=10)

@@ -363,3 +363,35 @@ def test_a_search_answer_is_judged_against_its_distinct_rivals(rival_confidence,
         assert out.failure_reason.startswith("ambiguous") and "180°" in out.failure_reason
     else:
         assert out is verdict
+
+
+def test_a_search_success_is_checked_for_rivals_even_when_decisive(tiny_model, monkeypatch):
+    """Scripted passes: a failed first pass, then a seed whose raw confidence 0.97 would have ended the search.
+    The rival check still runs, finds a distinct fit as good (a symmetric twin) and the answer is ambiguous."""
+    import hybridpoint.api as api
+    from hybridpoint.registration import confidence as C
+
+    src, ref, _ = room_pair(0)
+    pts = np.random.default_rng(0).uniform(-2, 2, (200, 3))
+    real = api._estimate
+    passes = iter([0.0, 100.0, 230.0] + [100.0] * 60)  # each pass's estimate: a turn about z (degrees)
+    verdicts = iter([C.Assessment(0.02, False, "weak", {}), C.Assessment(0.97, True, "", {}),
+                     C.Assessment(0.96, True, "", {})] + [C.Assessment(0.1, False, "weak", {})] * 60)
+
+    outputs: list = []
+
+    def scripted(*args, **kwargs):
+        if not outputs:  # one real pass: the network's outputs, for the result's node fields
+            outputs.append(real(*args, **kwargs).out)
+        estimate = _estimate_at(next(passes), pts)
+        estimate.out = outputs[0]
+        return estimate
+
+    monkeypatch.setattr(api, "_estimate", scripted)
+    monkeypatch.setattr(api._Estimate, "composed", lambda self, M: self)  # estimates as scripted
+    monkeypatch.setattr(C.Assessor, "assess", lambda self, *a, **k: next(verdicts))
+    result = hybridpoint.register(src, ref, tiny_model, rotation_search="auto", refine=None)
+    roles = [e["role"] for e in result.search_log]
+    assert roles[:2] == ["first", "seed"] and "rival" in roles[2:]
+    assert not result.success and result.failure_reason.startswith("ambiguous")
+    assert result.num_hypotheses == len(roles) < 48

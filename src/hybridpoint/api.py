@@ -385,7 +385,7 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
     """
     from .data.memory import check_memory, check_nodes
     from .data.pyramid import build_pyramid
-    from .registration.confidence import Assessor
+    from .registration.confidence import Assessor, found_by_search
     from .registration import rotation_search as rs
 
     _check_register_options(scale, voxelize, num_correspondences, memory_limit)
@@ -441,22 +441,20 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
         plan.follow(None if best.failed else best.transform[:3, :3])
         checking = False
         while True:
-            if mode == "auto" and best_verdict.success:
-                if best_verdict.confidence >= rs.DECISIVE:
-                    break
-                if not checking:  # a weak success: look for a symmetric rival before settling
-                    plan.check_only(rs.symmetric_alternatives(best.transform[:3, :3], ref_pts, space == "yaw"))
-                    checking = True
+            if mode == "auto" and best_verdict.success and not checking:
+                # A success that is not a decisive first pass: look for a rival before settling.
+                plan.check_only(rs.rival_rotations(best.transform[:3, :3], ref_pts, src_pts, space == "yaw"))
+                checking = True
             if (R := plan.next()) is None:
                 break
             M = rs.rotation_about(R, center)
             estimate = run(rs.rotate_source(batch, R, center)).composed(M)
-            verdict = assess(estimate)
+            verdict = found_by_search(assess(estimate))
             log.append(_log_entry(R, estimate, verdict, plan.role))
             candidates.append((estimate, verdict))
             if verdict.confidence > best_verdict.confidence:
                 best, best_verdict = estimate, verdict
-            plan.follow(None if estimate.failed else estimate.transform[:3, :3])
+            plan.follow(None if estimate.failed else estimate.transform[:3, :3], verdict.confidence)
         best_verdict = _against_rivals(best, best_verdict, candidates, cfg.fine.acceptance_radius)
     return _result(best, best_verdict, log, timings, start, cfg, ref_off, src_off, scale, src, ref,
                    max_correspondence_distance, refine)

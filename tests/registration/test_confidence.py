@@ -8,10 +8,12 @@ import pytest
 from hybridpoint.registration.confidence import (
     GATES,
     RIVAL_MARGIN,
+    SEARCH_BAR,
     Assessment,
     Assessor,
     confidence_from_features,
     failure_reason,
+    found_by_search,
     with_rivals,
 )
 from tests.helpers import random_transform, room_cloud
@@ -105,3 +107,19 @@ def test_a_failure_keeps_its_reason():
     v = Assessment(0.45, False, "the aligned clouds barely overlap", {})
     out = with_rivals(v, 0.0, 170.0)
     assert not out.success and out.failure_reason == v.failure_reason and out.confidence <= 0.45
+
+
+@pytest.mark.parametrize("raw, expected", [(0.0, 0.0), (SEARCH_BAR, 0.5), (1.0, 1.0), (SEARCH_BAR / 2, 0.25)])
+def test_a_search_pass_is_put_on_the_single_pass_scale(raw, expected):
+    out = found_by_search(Assessment(raw, raw >= 0.5, "" if raw >= 0.5 else "weak", {"overlap": 0.5}))
+    assert np.isclose(out.confidence, expected) and out.features == {"overlap": 0.5}
+
+
+def test_a_search_pass_below_the_bar_is_not_a_success():
+    out = found_by_search(Assessment(0.58, True, "", {}))  # a single pass would pass at 0.58
+    assert not out.success and out.confidence < 0.5
+    assert "rotated hypotheses" in out.failure_reason and f"{SEARCH_BAR}" in out.failure_reason
+    strong = found_by_search(Assessment(0.95, True, "", {}))
+    assert strong.success and 0.9 < strong.confidence < 0.95
+    failed = found_by_search(Assessment(0.2, False, "the aligned clouds barely overlap", {}))
+    assert not failed.success and failed.failure_reason == "the aligned clouds barely overlap"

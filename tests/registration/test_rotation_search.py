@@ -124,6 +124,31 @@ def test_symmetric_alternatives_are_half_turns_about_the_reference_axes():
     np.testing.assert_allclose(yaw @ R.T, np.diag([-1.0, -1.0, 1.0]), atol=1e-12)
 
 
+def test_rivals_add_the_principal_axes_alignments_except_for_lidar():
+    rng = np.random.default_rng(1)
+    ref = rng.normal(size=(2000, 3)) * [3.0, 2.0, 0.5]
+    src = rng.normal(size=(2000, 3)) * [0.5, 3.0, 2.0]
+    R = Rotation.from_rotvec([0.3, 0.1, -0.8]).as_matrix()
+    rivals = rs.rival_rotations(R, ref, src)
+    assert len(rivals) == 7 and all(_is_rotation(A) for A in rivals)
+    for got, want in zip(rivals, rs.symmetric_alternatives(R, ref) + rs.principal_axes_rotations(ref, src)):
+        np.testing.assert_allclose(got, want)
+    (yaw,) = rs.rival_rotations(R, ref, src, vertical_only=True)
+    np.testing.assert_allclose(yaw @ R.T, np.diag([-1.0, -1.0, 1.0]), atol=1e-12)
+
+
+def test_rivals_are_followed_up_once_and_only_from_a_plausible_pass():
+    plan = rs.SearchPlan([_about_z(90.0)])
+    plan.check_only([_about_z(180.0), _about_z(270.0)])
+    assert np.allclose(plan.next(), _about_z(180.0)) and plan.role == "rival"
+    plan.follow(_about_z(200.0), confidence=0.01)  # an implausible rival: no follow-up
+    assert np.allclose(plan.next(), _about_z(270.0))
+    plan.follow(_about_z(300.0), confidence=0.3)
+    assert np.allclose(plan.next(), _about_z(300.0)) and plan.role == "follow-up"
+    plan.follow(_about_z(330.0), confidence=0.9)  # one follow-up only
+    assert plan.next() is None
+
+
 def test_search_plan_check_only_replaces_the_seeds():
     plan = rs.SearchPlan([_about_z(90.0), _about_z(180.0)])
     plan.check_only([_about_z(270.0)])

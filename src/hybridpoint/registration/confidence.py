@@ -162,6 +162,26 @@ def failure_reason(f: dict[str, float], confidence: float) -> str:
     return "" if scores[weakest] >= 0.5 else REASONS[weakest].format(**f)
 
 
+# A result picked among many rotated hypotheses needs more evidence than a single pass. Over the 1612 passes of
+# 36 searches on synthetic negatives (seed 5, not the benchmark's; first passes at most 0.34) the best wrong fits
+# reached 0.55 (a room half folded onto the other half) and 0.58 (a room against a box); 24 of the 29 right
+# passes of 16 held-out synthetic positives (seed 9200) were above 0.69.
+SEARCH_BAR = 0.65
+
+
+def found_by_search(verdict: Assessment) -> Assessment:
+    """``verdict`` of a rotation-search pass on the single-pass scale: confidence mapped piecewise linearly so
+    that ``SEARCH_BAR`` becomes 0.5 (0 and 1 stay), so ``success`` (confidence >= 0.5) needs ``SEARCH_BAR``."""
+    c = verdict.confidence
+    confidence = 0.5 * c / SEARCH_BAR if c < SEARCH_BAR else 0.5 + 0.5 * (c - SEARCH_BAR) / (1.0 - SEARCH_BAR)
+    success = verdict.success and confidence >= 0.5
+    reason = verdict.failure_reason
+    if verdict.success and not success:
+        reason = (f"found among rotated hypotheses with confidence {c:.2f}, short of the {SEARCH_BAR} a search "
+                  "result needs")
+    return Assessment(confidence, success, reason, verdict.features)
+
+
 # A rival closer than this to the answer is the same solution, not a competitor.
 RIVAL_MIN_DEGREES = 15.0
 RIVAL_MARGIN = 0.15

@@ -13,9 +13,12 @@ those it was trained on. Two things widen that:
   then the 24 of the cube group, at most 62° from any rotation) or, for gravity-aligned LiDAR, yaw steps about
   the up axis.
 * **Rivals.** Rooms and streets are often nearly symmetric, and a half-turned source can fit almost as well as
-  the right one. A success short of ``DECISIVE`` confidence is therefore checked against its half-turns about
-  the reference's principal axes (``symmetric_alternatives``), and the answer's confidence is capped by its
-  margin over the best distinct rival (``confidence.with_rivals``).
+  the right one. Any success but a first pass of ``DECISIVE`` confidence is therefore checked against its
+  half-turns about the reference's principal axes and the principal-axes alignments (``rival_rotations``), and
+  the answer's confidence is capped by its margin over the best distinct rival (``confidence.with_rivals``).
+* **A higher bar.** Among many hypotheses a wrong one fits well by chance more often than a single pass does,
+  so a search pass's confidence is put on the single-pass scale by ``confidence.found_by_search``: it needs
+  ``SEARCH_BAR`` (0.65) to count as a success.
 
 The pyramid (grid levels, neighbours, hybrid nodes) is computed once: radius neighbourhoods and ISS saliency do
 not depend on the orientation, so only the source coordinates are rotated, about the source centroid, before
@@ -33,7 +36,10 @@ from scipy.spatial.transform import Rotation
 from .metrics import relative_rotation_error
 
 MODES = ("auto", "on", "off")
-DECISIVE = 0.9  # "auto" stops at the first estimate this confident; a weaker success is checked against rivals
+DECISIVE = 0.9  # a first pass this confident ends "auto"; any other success is checked against rivals
+# A rival pass below this confidence is not followed up: on synthetic searches the twins that came close to the
+# answer were reached from rival or seed passes of 0.11-0.33, while 84 % of the rival passes were below 0.02.
+RIVAL_FOLLOWUP_CONFIDENCE = 0.02
 
 
 def normalize_mode(rotation_search: Any) -> str:
@@ -101,6 +107,14 @@ def symmetric_alternatives(R: np.ndarray, ref: np.ndarray, vertical_only: bool =
     return [Rotation.from_rotvec(np.pi * a).as_matrix() @ R for a in axes]
 
 
+def rival_rotations(R: np.ndarray, ref: np.ndarray, src: np.ndarray, vertical_only: bool = False) -> list[np.ndarray]:
+    """Where to look for a rival of a success found with the source turned by R: its symmetric alternatives,
+    then (SO(3)) the principal-axes alignments, which find the true fit of a scene whose twin the search
+    reached first (a room corner looks the same turned 120° about its diagonal)."""
+    alternatives = symmetric_alternatives(R, ref, vertical_only)
+    return alternatives if vertical_only else alternatives + principal_axes_rotations(ref, src)
+
+
 def yaw_hypotheses(step_degrees: float = 45.0) -> list[np.ndarray]:
     """(3, 3) rotations about +z by multiples of ``step_degrees`` (identity excluded), farthest first."""
     angles = np.arange(step_degrees, 360.0 - 1e-9, step_degrees)
@@ -132,8 +146,8 @@ class SearchPlan:
     """Which source rotation to register next: the follow-up of the last pass, else the next seed.
 
     ``next()`` returns a (3, 3) rotation (the source is turned by it about its centroid) or None when the plan is
-    spent, and sets ``role`` to ``"follow-up"``, ``"seed"`` or ``"rival"``; ``follow(R)`` reports the rotation
-    estimated by the pass just run (None if it failed). A rotation within ``revisit_degrees`` of one already
+    spent, and sets ``role`` to ``"follow-up"``, ``"seed"`` or ``"rival"``; ``follow(R, confidence)`` reports the
+    rotation estimated by the pass just run (None if it failed). A rotation within ``revisit_degrees`` of one already
     tried is skipped, so chains that reach the same place stop there.
     """
 
@@ -144,18 +158,25 @@ class SearchPlan:
         self._depth = 0
         self._followup: np.ndarray | None = None
         self.max_followups, self.revisit_degrees, self.max_passes = max_followups, revisit_degrees, max_passes
+        self.min_confidence = 0.0
         self.role, self._seed_role = "first", "seed"
 
     def _new(self, R: np.ndarray) -> bool:
         tried = np.stack(self._tried)  # (K, 3, 3)
         return bool(np.min(relative_rotation_error(tried, np.broadcast_to(R, tried.shape))) >= self.revisit_degrees)
 
-    def check_only(self, rotations: list[np.ndarray]) -> None:
-        """Replace the remaining seeds by ``rotations``, the rivals of a weak success (follow-ups still apply)."""
+    def check_only(self, rotations: list[np.ndarray], max_followups: int = 1,
+                   min_confidence: float = RIVAL_FOLLOWUP_CONFIDENCE) -> None:
+        """Replace the remaining seeds by ``rotations``, the rivals of a success, each followed up at most
+        ``max_followups`` times (a symmetric twin is reached in one) and only from a pass of at least
+        ``min_confidence``."""
         self._seeds, self._seed_role = list(rotations), "rival"
+        self.max_followups, self.min_confidence = max_followups, min_confidence
 
-    def follow(self, estimated: np.ndarray | None) -> None:
-        if estimated is not None and self._depth < self.max_followups and self._new(estimated):
+    def follow(self, estimated: np.ndarray | None, confidence: float = 1.0) -> None:
+        """Report the rotation estimated by the pass just run (None if it failed) and its confidence."""
+        if (estimated is not None and confidence >= self.min_confidence and self._depth < self.max_followups
+                and self._new(estimated)):
             self._followup = estimated
 
     def next(self) -> np.ndarray | None:
