@@ -18,7 +18,7 @@ not flagged though correct (missed); network passes per pair (mean/max). ``--neg
 (``data.synthetic.negatives``): how many of them ours flags successful (should be none).
 
 Usage: python benchmarks/bench_rotation.py [--lists 3DMatch 3DLoMatch KITTI synthetic-indoor synthetic-outdoor]
-           [--angles 0 90 180] [--limit N] [--synthetic-pairs N] [--no-baseline] [--negatives
+           [--angles 0 90 180] [--limit N] [--first I] [--synthetic-pairs N] [--no-baseline] [--negatives
            [--negatives-per-case K]] [--register-kwargs '{"rotation_search": false}'] [--seed S] [--out runs.jsonl]
 Real pairs are for evaluation only: choose checkpoints and thresholds on the synthetic sets.
 """
@@ -324,6 +324,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--angles", nargs="+", type=float, default=None,
                    help="extra rotations in degrees (default 0 45 90 135 180; KITTI 0 90 180)")
     p.add_argument("--limit", type=int, default=None, help="at most N pairs per list")
+    p.add_argument("--first", type=int, default=0, help="skip each list's pairs before this index (to split a "
+                   "list over processes; same axes as a whole run)")
     p.add_argument("--synthetic-pairs", type=int, default=10, help="held-out synthetic pairs per kind (10)")
     p.add_argument("--cache", default=str(REPO / "runs" / "cache"), help="synthetic pair cache (runs/cache)")
     p.add_argument("--no-baseline", action="store_true", help="skip Open3D FPFH + RANSAC")
@@ -352,6 +354,8 @@ def main(argv: list[str] | None = None) -> None:
                                                                             args.ransac_iterations)):
         if value is not None and value < 1:
             fail(f"{flag} must be >= 1, got {value}")
+    if args.first < 0:
+        fail(f"--first must be >= 0, got {args.first}")
     if args.angles is not None and any(not 0.0 <= a <= 180.0 for a in args.angles):
         fail(f"--angles must lie in [0, 180] degrees, got {args.angles}")
     if not args.lists and not args.negatives:
@@ -376,6 +380,8 @@ def main(argv: list[str] | None = None) -> None:
             angles = args.angles or list(DEFAULT_ANGLES.get(name, ANGLES))
             baseline = fpfh_methods(FPFH_VOXEL[name], args.ransac_iterations)[BASELINE] if have_o3d else None
             for case in cases(name, angles, args.limit, args.synthetic_pairs, Path(args.cache), args.seed):
+                if case.index < args.first:
+                    continue
                 base = {"section": "rotation", "list": name, "index": case.index, "angle": case.angle,
                         "axis": case.axis.tolist()}
                 line = f"  {name} #{case.index} {case.angle:g}°:"

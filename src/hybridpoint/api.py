@@ -359,11 +359,11 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
         num_correspondences: keep only the N highest-scoring correspondences for the returned set and for
             RANSAC (the paper evaluates with 1000).
         estimator: ``"lgr"`` (default) or ``"ransac"`` over the same correspondences.
-        rotation_search: ``"auto"``: when the first pass is not confident, register turned copies of the source
-            (by each pass's own estimate, then by seed rotations; :mod:`.registration.rotation_search`) until one
-            is confident, and keep the most confident result; ``"on"``: run the whole search plan (at most
-            48 passes); ``"off"`` / False: the paper's
-            single pass (the reference's computation exactly). None (default): ``$HYBRIDPOINT_ROTATION_SEARCH``,
+        rotation_search: ``"auto"``: when the first pass is not decisive (confidence < 0.9), register turned
+            copies of the source (by each pass's own estimate, then by seed rotations;
+            :mod:`.registration.rotation_search`) until one succeeds, check that success against its rivals, and
+            keep the most confident result; ``"on"``: run the whole search plan (at most 48 passes); ``"off"`` /
+            False: the paper's single pass (the reference's computation exactly). None (default): ``$HYBRIDPOINT_ROTATION_SEARCH``,
             else ``"auto"``.
         search_space: ``"so3"`` (any rotation; default for indoor models) or ``"yaw"`` (about +z, for
             gravity-aligned LiDAR; default for outdoor models, i.e. an input grid of 10 cm or more).
@@ -454,7 +454,7 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
             candidates.append((estimate, verdict))
             if verdict.confidence > best_verdict.confidence:
                 best, best_verdict = estimate, verdict
-            plan.follow(None if estimate.failed else estimate.transform[:3, :3], verdict.confidence)
+            plan.follow(None if estimate.failed else estimate.transform[:3, :3])
         best_verdict = _against_rivals(best, best_verdict, candidates, cfg.fine.acceptance_radius)
     return _result(best, best_verdict, log, timings, start, cfg, ref_off, src_off, scale, src, ref,
                    max_correspondence_distance, refine)

@@ -137,18 +137,6 @@ def test_rivals_add_the_principal_axes_alignments_except_for_lidar():
     np.testing.assert_allclose(yaw @ R.T, np.diag([-1.0, -1.0, 1.0]), atol=1e-12)
 
 
-def test_rivals_are_followed_up_once_and_only_from_a_plausible_pass():
-    plan = rs.SearchPlan([_about_z(90.0)])
-    plan.check_only([_about_z(180.0), _about_z(270.0)])
-    assert np.allclose(plan.next(), _about_z(180.0)) and plan.role == "rival"
-    plan.follow(_about_z(200.0), confidence=0.01)  # an implausible rival: no follow-up
-    assert np.allclose(plan.next(), _about_z(270.0))
-    plan.follow(_about_z(300.0), confidence=0.3)
-    assert np.allclose(plan.next(), _about_z(300.0)) and plan.role == "follow-up"
-    plan.follow(_about_z(330.0), confidence=0.9)  # one follow-up only
-    assert plan.next() is None
-
-
 def test_search_plan_check_only_replaces_the_seeds():
     plan = rs.SearchPlan([_about_z(90.0), _about_z(180.0)])
     plan.check_only([_about_z(270.0)])

@@ -37,9 +37,6 @@ from .metrics import relative_rotation_error
 
 MODES = ("auto", "on", "off")
 DECISIVE = 0.9  # a first pass this confident ends "auto"; any other success is checked against rivals
-# A rival pass below this confidence is not followed up: on synthetic searches the twins that came close to the
-# answer were reached from rival or seed passes of 0.11-0.33, while 84 % of the rival passes were below 0.02.
-RIVAL_FOLLOWUP_CONFIDENCE = 0.02
 
 
 def normalize_mode(rotation_search: Any) -> str:
@@ -146,8 +143,8 @@ class SearchPlan:
     """Which source rotation to register next: the follow-up of the last pass, else the next seed.
 
     ``next()`` returns a (3, 3) rotation (the source is turned by it about its centroid) or None when the plan is
-    spent, and sets ``role`` to ``"follow-up"``, ``"seed"`` or ``"rival"``; ``follow(R, confidence)`` reports the
-    rotation estimated by the pass just run (None if it failed). A rotation within ``revisit_degrees`` of one already
+    spent, and sets ``role`` to ``"follow-up"``, ``"seed"`` or ``"rival"``; ``follow(R)`` reports the rotation
+    estimated by the pass just run (None if it failed). A rotation within ``revisit_degrees`` of one already
     tried is skipped, so chains that reach the same place stop there.
     """
 
@@ -158,25 +155,20 @@ class SearchPlan:
         self._depth = 0
         self._followup: np.ndarray | None = None
         self.max_followups, self.revisit_degrees, self.max_passes = max_followups, revisit_degrees, max_passes
-        self.min_confidence = 0.0
         self.role, self._seed_role = "first", "seed"
 
     def _new(self, R: np.ndarray) -> bool:
         tried = np.stack(self._tried)  # (K, 3, 3)
         return bool(np.min(relative_rotation_error(tried, np.broadcast_to(R, tried.shape))) >= self.revisit_degrees)
 
-    def check_only(self, rotations: list[np.ndarray], max_followups: int = 1,
-                   min_confidence: float = RIVAL_FOLLOWUP_CONFIDENCE) -> None:
-        """Replace the remaining seeds by ``rotations``, the rivals of a success, each followed up at most
-        ``max_followups`` times (a symmetric twin is reached in one) and only from a pass of at least
-        ``min_confidence``."""
+    def check_only(self, rotations: list[np.ndarray]) -> None:
+        """Replace the remaining seeds by ``rotations``, the rivals of a success. They are followed up like seeds:
+        a rival pass far from the twin often reaches it only after a few follow-ups."""
         self._seeds, self._seed_role = list(rotations), "rival"
-        self.max_followups, self.min_confidence = max_followups, min_confidence
 
-    def follow(self, estimated: np.ndarray | None, confidence: float = 1.0) -> None:
-        """Report the rotation estimated by the pass just run (None if it failed) and its confidence."""
-        if (estimated is not None and confidence >= self.min_confidence and self._depth < self.max_followups
-                and self._new(estimated)):
+    def follow(self, estimated: np.ndarray | None) -> None:
+        """Report the rotation estimated by the pass just run (None if it failed)."""
+        if estimated is not None and self._depth < self.max_followups and self._new(estimated):
             self._followup = estimated
 
     def next(self) -> np.ndarray | None:
