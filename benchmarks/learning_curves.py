@@ -5,8 +5,9 @@ step is read from the file's metadata) and ``RUN/last``: recalls of the model's 
 search, no refinement) on held-out synthetic pairs (``--val-pairs`` pairs of seed 9000, never trained on) and on
 real data, evaluation only, as ``compare_baselines.py`` measures them — indoor: ``synthetic_val_rmse_recall``
 (RMSE < 0.2 m; synthetic pairs have no gt.info) and for the 3DMatch / 3DLoMatch mini lists ``*_RR`` (the official
-gt.info criterion on their non-consecutive pairs, per scene) and ``*_rmse_recall`` (RMSE < 0.2 m, all pairs); outdoor: ``synthetic_val_RR`` and ``KITTI_RR`` (KITTI's RR:
-RRE < 5°, RTE < 2 m; the KITTI-format scans, frame 0 vs 2-5). Appends to ``OUT/curves.csv`` (steps already there
+gt.info criterion on their non-consecutive pairs, per scene) and ``*_rmse_recall`` (RMSE < 0.2 m, all pairs);
+outdoor: ``synthetic_val_RR`` and ``KITTI_RR`` (KITTI's RR: RRE < 5°, RTE < 2 m; the KITTI-format scans, frame 0
+vs 2-5). Appends to ``OUT/curves.csv`` (steps already there
 are not evaluated again; older files, whose ``*_RR`` columns held the RMSE recall, are renamed on reading) and
 draws ``OUT/curves.png`` (smoothed training losses and the recalls). ``--replot`` only redraws the PNG from
 ``curves.csv`` and the runs' ``history.jsonl`` (no snapshot needed, nothing evaluated).

@@ -363,8 +363,8 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
             copies of the source (by each pass's own estimate, then by seed rotations;
             :mod:`.registration.rotation_search`) until one succeeds, check that success against its rivals, and
             keep the most confident result; ``"on"``: run the whole search plan (at most 48 passes); ``"off"`` /
-            False: the paper's single pass (the reference's computation exactly). None (default): ``$HYBRIDPOINT_ROTATION_SEARCH``,
-            else ``"auto"``.
+            False: the paper's single pass (the reference's computation exactly). None (default):
+            ``$HYBRIDPOINT_ROTATION_SEARCH``, else ``"auto"``.
         search_space: ``"so3"`` (any rotation; default for indoor models) or ``"yaw"`` (about +z, for
             gravity-aligned LiDAR; default for outdoor models, i.e. an input grid of 10 cm or more).
         memory_limit: refuse (PointCloudError) before building anything when the estimated memory exceeds this

@@ -174,12 +174,15 @@ def found_by_search(verdict: Assessment) -> Assessment:
     that ``SEARCH_BAR`` becomes 0.5 (0 and 1 stay), so ``success`` (confidence >= 0.5) needs ``SEARCH_BAR``."""
     c = verdict.confidence
     confidence = 0.5 * c / SEARCH_BAR if c < SEARCH_BAR else 0.5 + 0.5 * (c - SEARCH_BAR) / (1.0 - SEARCH_BAR)
+    return _lowered(verdict, confidence, f"found among rotated hypotheses with confidence {c:.2f}, short of the "
+                    f"{SEARCH_BAR} a search result needs", verdict.features)
+
+
+def _lowered(verdict: Assessment, confidence: float, reason: str, features: dict[str, float]) -> Assessment:
+    """``verdict`` with a lower ``confidence``; a success it ends fails with ``reason``, a failure keeps its own."""
     success = verdict.success and confidence >= 0.5
-    reason = verdict.failure_reason
-    if verdict.success and not success:
-        reason = (f"found among rotated hypotheses with confidence {c:.2f}, short of the {SEARCH_BAR} a search "
-                  "result needs")
-    return Assessment(confidence, success, reason, verdict.features)
+    lost = verdict.success and not success
+    return Assessment(confidence, success, reason if lost else verdict.failure_reason, features)
 
 
 # A rival closer than this to the answer is the same solution, not a competitor.
@@ -193,11 +196,7 @@ def with_rivals(verdict: Assessment, margin_over_rival: float, rival_degrees: fl
     cap = 0.5 + margin_over_rival - RIVAL_MARGIN
     if cap >= verdict.confidence:
         return verdict
-    confidence = max(0.0, cap)
-    success = verdict.success and confidence >= 0.5
-    reason = verdict.failure_reason
-    if verdict.success and not success:
-        reason = (f"ambiguous: an estimate {rival_degrees:.0f}° away fits almost as well (confidence "
-                  f"{verdict.confidence - margin_over_rival:.2f} against {verdict.confidence:.2f}), as in a "
-                  "symmetric scene")
-    return Assessment(confidence, success, reason, {**verdict.features, "rival_margin": margin_over_rival})
+    reason = (f"ambiguous: an estimate {rival_degrees:.0f}° away fits almost as well (confidence "
+              f"{verdict.confidence - margin_over_rival:.2f} against {verdict.confidence:.2f}), as in a "
+              "symmetric scene")
+    return _lowered(verdict, max(0.0, cap), reason, {**verdict.features, "rival_margin": margin_over_rival})
