@@ -395,3 +395,34 @@ def test_a_search_success_is_checked_for_rivals_even_when_decisive(tiny_model, m
     assert roles[:2] == ["first", "seed"] and "rival" in roles[2:]
     assert not result.success and result.failure_reason.startswith("ambiguous")
     assert result.num_hypotheses == len(roles) < 48
+
+
+def test_a_room_search_starts_from_the_plane_frame_hypotheses_and_stops_at_its_budget(tiny_model, monkeypatch):
+    """Scripted failing passes on a room pair: the first seed is the best-overlap plane-frame rotation, every
+    seed follows the plane hypotheses' order, and a search that never succeeds stops at PLANE_MAX_PASSES."""
+    import hybridpoint.api as api
+    from hybridpoint.registration import confidence as C
+    from hybridpoint.registration import manhattan
+    from hybridpoint.registration import rotation_search as rs
+
+    src, ref, _ = room_pair(0)
+    real = api._estimate
+    outputs: list = []
+
+    def scripted(*args, **kwargs):
+        if not outputs:
+            outputs.append(real(*args, **kwargs))
+        return api._Estimate(np.eye(4), outputs[0].ref_corr, outputs[0].src_corr, outputs[0].scores,
+                             outputs[0].out, "no agreement")  # failed: nothing to follow up
+
+    monkeypatch.setattr(api, "_estimate", scripted)
+    monkeypatch.setattr(C.Assessor, "assess", lambda self, *a, **k: C.Assessment(0.0, False, "weak", {}))
+    result = hybridpoint.register(src, ref, tiny_model, rotation_search="auto", refine=None)
+    v = tiny_model.cfg.pyramid.init_voxel_size
+    ref_pts, _ = api.prepare_cloud(ref, "ref", tiny_model.cfg)
+    src_pts, _ = api.prepare_cloud(src, "src", tiny_model.cfg)
+    planes = manhattan.plane_hypotheses(ref_pts, src_pts, manhattan.NORMAL_GRID * v, manhattan.CELL * v)
+    seeds = [np.asarray(e["rotation"]) for e in result.search_log[1:]]
+    assert [e["role"] for e in result.search_log[1:]] == ["seed"] * len(seeds)
+    np.testing.assert_allclose(seeds[: len(planes.rotations)], planes.rotations[: len(seeds)], atol=1e-9)
+    assert result.num_hypotheses == rs.PLANE_MAX_PASSES and not result.success

@@ -436,14 +436,24 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
     candidates = [(best, best_verdict)]
     if mode == "on" or (mode == "auto" and best_verdict.confidence < rs.DECISIVE):
         center = src_pts.astype(np.float64).mean(axis=0)
-        seeds = rs.so3_hypotheses(ref_pts, src_pts) if space == "so3" else rs.yaw_hypotheses()
-        plan = rs.SearchPlan(seeds)
+        planes = _plane_hypotheses(ref_pts, src_pts, cfg, timings) if space == "so3" else None
+        if space == "yaw":
+            seeds = rs.yaw_hypotheses()
+        else:
+            seeds = (planes.rotations if planes else []) + rs.so3_hypotheses(ref_pts, src_pts)
+        # Plane-frame seeds start a few degrees from their answer: one follow-up is enough for them.
+        plan = (rs.SearchPlan(seeds, max_followups=1, max_passes=rs.PLANE_MAX_PASSES) if planes
+                else rs.SearchPlan(seeds))
         plan.follow(None if best.failed else best.transform[:3, :3])
         checking = False
         while True:
             if mode == "auto" and best_verdict.success and not checking:
                 # A success that is not a decisive first pass: look for a rival before settling.
-                plan.check_only(rs.rival_rotations(best.transform[:3, :3], ref_pts, src_pts, space == "yaw"))
+                R = best.transform[:3, :3]
+                if planes:
+                    plan.check_only(planes.rivals(R))
+                else:
+                    plan.check_only(rs.rival_rotations(R, ref_pts, src_pts, space == "yaw"))
                 checking = True
             if (R := plan.next()) is None:
                 break
@@ -458,6 +468,17 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
         best_verdict = _against_rivals(best, best_verdict, candidates, cfg.fine.acceptance_radius)
     return _result(best, best_verdict, log, timings, start, cfg, ref_off, src_off, scale, src, ref,
                    max_correspondence_distance, refine)
+
+
+def _plane_hypotheses(ref_pts: np.ndarray, src_pts: np.ndarray, cfg: Config, timings: dict):
+    """:func:`.registration.manhattan.plane_hypotheses` at the model's grid (None: no plane frames)."""
+    from .registration import manhattan
+
+    t0 = time.perf_counter()
+    v = cfg.pyramid.init_voxel_size
+    planes = manhattan.plane_hypotheses(ref_pts, src_pts, manhattan.NORMAL_GRID * v, manhattan.CELL * v)
+    timings["plane_hypotheses"] = time.perf_counter() - t0
+    return planes
 
 
 def _against_rivals(best: "_Estimate", verdict, candidates: list, acceptance_radius: float):

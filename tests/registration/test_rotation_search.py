@@ -141,3 +141,13 @@ def test_search_plan_check_only_replaces_the_seeds():
     plan = rs.SearchPlan([_about_z(90.0), _about_z(180.0)])
     plan.check_only([_about_z(270.0)])
     assert np.allclose(plan.next(), _about_z(270.0)) and plan.next() is None
+
+
+def test_check_only_can_limit_the_rivals_follow_ups():
+    plan = rs.SearchPlan([_about_z(90.0)], max_followups=3)
+    plan.check_only([_about_z(180.0)], max_followups=1)
+    assert np.allclose(plan.next(), _about_z(180.0)) and plan.role == "rival"
+    plan.follow(_about_z(200.0))
+    assert np.allclose(plan.next(), _about_z(200.0)) and plan.role == "follow-up"
+    plan.follow(_about_z(230.0))  # a second follow-up of the rival exceeds the limit
+    assert plan.next() is None

@@ -37,6 +37,8 @@ from .metrics import relative_rotation_error
 
 MODES = ("auto", "on", "off")
 DECISIVE = 0.9  # a first pass this confident ends "auto"; any other success is checked against rivals
+MAX_PASSES = 48  # network passes a search may run (the first one included)
+PLANE_MAX_PASSES = 32  # the same when the clouds' plane frames give precise seeds
 
 
 def normalize_mode(rotation_search: Any) -> str:
@@ -149,7 +151,7 @@ class SearchPlan:
     """
 
     def __init__(self, seeds: list[np.ndarray], max_followups: int = 3, revisit_degrees: float = 8.0,
-                 max_passes: int = 48):
+                 max_passes: int = MAX_PASSES):
         self._seeds = list(seeds)
         self._tried: list[np.ndarray] = [np.eye(3)]
         self._depth = 0
@@ -161,10 +163,12 @@ class SearchPlan:
         tried = np.stack(self._tried)  # (K, 3, 3)
         return bool(np.min(relative_rotation_error(tried, np.broadcast_to(R, tried.shape))) >= self.revisit_degrees)
 
-    def check_only(self, rotations: list[np.ndarray]) -> None:
-        """Replace the remaining seeds by ``rotations``, the rivals of a success. They are followed up like seeds:
-        a rival pass far from the twin often reaches it only after a few follow-ups."""
+    def check_only(self, rotations: list[np.ndarray], max_followups: int | None = None) -> None:
+        """Replace the remaining seeds by ``rotations``, the rivals of a success. They are followed up like seeds
+        (or ``max_followups`` times): a rival pass far from the twin often reaches it only after a few follow-ups."""
         self._seeds, self._seed_role = list(rotations), "rival"
+        if max_followups is not None:
+            self.max_followups = max_followups
 
     def follow(self, estimated: np.ndarray | None) -> None:
         """Report the rotation estimated by the pass just run (None if it failed)."""
