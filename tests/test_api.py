@@ -355,14 +355,30 @@ def test_a_search_answer_is_judged_against_its_distinct_rivals(rival_confidence,
     pts = np.random.default_rng(0).uniform(-2, 2, (200, 3))
     best, same, flipped = _estimate_at(10.0, pts), _estimate_at(13.0, pts), _estimate_at(190.0, pts)
     verdict = Assessment(0.72, True, "", {})
-    candidates = [(best, verdict), (same, Assessment(0.71, True, "", {})),
-                  (flipped, Assessment(rival_confidence, rival_confidence >= 0.5, "", {}))]
-    out = _against_rivals(best, verdict, candidates, acceptance_radius=0.1)
+    candidates = [(best, verdict, 0.72), (same, Assessment(0.71, True, "", {}), 0.71),
+                  (flipped, Assessment(rival_confidence, rival_confidence >= 0.5, "", {}), rival_confidence)]
+    out = _against_rivals(best, verdict, 0.72, candidates, acceptance_radius=0.1)
     assert out.success is success and (out.confidence >= 0.5) is success
     if not success:
         assert out.failure_reason.startswith("ambiguous") and "180°" in out.failure_reason
     else:
         assert out is verdict
+
+
+def test_a_first_pass_and_a_search_rival_are_compared_before_the_search_bar():
+    """A first pass at 0.64 and a half-turned search pass at 0.60 fit about as well: a tie, though the search
+    bar puts the rival at 0.46 on the single-pass scale (synthetic unrelated rooms did exactly this)."""
+    from hybridpoint.api import _against_rivals
+    from hybridpoint.registration.confidence import Assessment, found_by_search
+
+    pts = np.random.default_rng(0).uniform(-2, 2, (200, 3))
+    first, flipped = _estimate_at(0.0, pts), _estimate_at(178.0, pts)
+    verdict = Assessment(0.64, True, "", {})
+    rival = Assessment(0.60, True, "", {})
+    assert found_by_search(rival).confidence < 0.64 - 0.15  # on the mapped scale it would not be a rival
+    out = _against_rivals(first, verdict, 0.64, [(first, verdict, 0.64), (flipped, found_by_search(rival), 0.60)],
+                          acceptance_radius=0.1)
+    assert not out.success and "178°" in out.failure_reason and "0.60 against 0.64" in out.failure_reason
 
 
 def test_a_search_success_is_checked_for_rivals_even_when_decisive(tiny_model, monkeypatch):

@@ -433,9 +433,12 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
 
     best_verdict = assess(best)
     log = [_log_entry(np.eye(3), best, best_verdict, "first")]
-    candidates = [(best, best_verdict)]
+    # (estimate, verdict, confidence before found_by_search): rivals are compared on the criterion's own scale,
+    # so a first pass and a search pass that fit equally well are a tie.
+    candidates = [(best, best_verdict, best_verdict.confidence)]
     if mode == "on" or (mode == "auto" and best_verdict.confidence < rs.DECISIVE):
         center = src_pts.astype(np.float64).mean(axis=0)
+        best_raw = best_verdict.confidence
         planes = _plane_hypotheses(ref_pts, src_pts, cfg, timings) if space == "so3" else None
         if space == "yaw":
             seeds = rs.yaw_hypotheses()
@@ -459,13 +462,14 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
                 break
             M = rs.rotation_about(R, center)
             estimate = run(rs.rotate_source(batch, R, center)).composed(M)
-            verdict = found_by_search(assess(estimate))
+            raw = assess(estimate)
+            verdict = found_by_search(raw)
             log.append(_log_entry(R, estimate, verdict, plan.role))
-            candidates.append((estimate, verdict))
+            candidates.append((estimate, verdict, raw.confidence))
             if verdict.confidence > best_verdict.confidence:
-                best, best_verdict = estimate, verdict
+                best, best_verdict, best_raw = estimate, verdict, raw.confidence
             plan.follow(None if estimate.failed else estimate.transform[:3, :3])
-        best_verdict = _against_rivals(best, best_verdict, candidates, cfg.fine.acceptance_radius)
+        best_verdict = _against_rivals(best, best_verdict, best_raw, candidates, cfg.fine.acceptance_radius)
     return _result(best, best_verdict, log, timings, start, cfg, ref_off, src_off, scale, src, ref,
                    max_correspondence_distance, refine)
 
@@ -481,20 +485,21 @@ def _plane_hypotheses(ref_pts: np.ndarray, src_pts: np.ndarray, cfg: Config, tim
     return planes
 
 
-def _against_rivals(best: "_Estimate", verdict, candidates: list, acceptance_radius: float):
-    """``verdict`` capped by its margin over the most confident pass that reached a distinct solution (rotation
-    ``RIVAL_MIN_DEGREES`` away, or its source centroid moved 3 acceptance radii elsewhere)."""
+def _against_rivals(best: "_Estimate", verdict, best_raw: float, candidates: list, acceptance_radius: float):
+    """``verdict`` capped by the margin of ``best_raw`` (its confidence before ``found_by_search``) over the most
+    confident pass, on the same scale, that reached a distinct solution (rotation ``RIVAL_MIN_DEGREES`` away, or
+    its source centroid moved 3 acceptance radii elsewhere); ``candidates``: (estimate, verdict, raw confidence)."""
     from .registration import confidence as C
 
     centroid = best.src_corr.mean(axis=0) if len(best.src_corr) else np.zeros(3)
     rival, rival_degrees = 0.0, 0.0
-    for estimate, other in candidates:
+    for estimate, _, raw in candidates:
         degrees = relative_rotation_error(best.transform, estimate.transform)
         moved = np.linalg.norm(apply_transform(centroid[None], best.transform)
                                - apply_transform(centroid[None], estimate.transform))
-        if (degrees >= C.RIVAL_MIN_DEGREES or moved > 3 * acceptance_radius) and other.confidence > rival:
-            rival, rival_degrees = other.confidence, degrees
-    return C.with_rivals(verdict, verdict.confidence - rival, rival_degrees)
+        if (degrees >= C.RIVAL_MIN_DEGREES or moved > 3 * acceptance_radius) and raw > rival:
+            rival, rival_degrees = raw, degrees
+    return C.with_rivals(verdict, best_raw - rival, rival_degrees, compared=(rival, best_raw))
 
 
 def _log_entry(R: np.ndarray, estimate: _Estimate, verdict, role: str) -> dict[str, Any]:

@@ -165,7 +165,8 @@ def failure_reason(f: dict[str, float], confidence: float) -> str:
 # A result picked among many rotated hypotheses needs more evidence than a single pass. Over the 1612 passes of
 # 36 searches on synthetic negatives (seed 5, not the benchmark's; first passes at most 0.34) the best wrong fits
 # reached 0.55 (a room half folded onto the other half) and 0.58 (a room against a box); 24 of the 29 right
-# passes of 16 held-out synthetic positives (seed 9200) were above 0.69.
+# passes of 16 held-out synthetic positives (seed 9200) were above 0.69. With plane-frame seeds
+# (:mod:`.manhattan`), 17 searches on the same negatives reached 0.62 (unrelated box-like rooms): the margin is thin.
 SEARCH_BAR = 0.65
 
 
@@ -190,13 +191,17 @@ RIVAL_MIN_DEGREES = 15.0
 RIVAL_MARGIN = 0.15
 
 
-def with_rivals(verdict: Assessment, margin_over_rival: float, rival_degrees: float) -> Assessment:
+def with_rivals(verdict: Assessment, margin_over_rival: float, rival_degrees: float,
+                compared: tuple[float, float] | None = None) -> Assessment:
     """``verdict`` with its confidence capped at ``0.5 + margin_over_rival - RIVAL_MARGIN``: an answer whose best
-    distinct rival (``rival_degrees`` away) is within ``RIVAL_MARGIN`` of its confidence is not a success."""
+    distinct rival (``rival_degrees`` away) is within ``RIVAL_MARGIN`` of its confidence is not a success.
+
+    ``compared``: the (rival, answer) confidences the margin was taken between, when they are not
+    ``verdict.confidence`` and the rival's on its scale (the search compares passes before ``found_by_search``)."""
     cap = 0.5 + margin_over_rival - RIVAL_MARGIN
     if cap >= verdict.confidence:
         return verdict
+    rival, answer = compared or (verdict.confidence - margin_over_rival, verdict.confidence)
     reason = (f"ambiguous: an estimate {rival_degrees:.0f}° away fits almost as well (confidence "
-              f"{verdict.confidence - margin_over_rival:.2f} against {verdict.confidence:.2f}), as in a "
-              "symmetric scene")
+              f"{rival:.2f} against {answer:.2f}), as in a symmetric scene")
     return _lowered(verdict, max(0.0, cap), reason, {**verdict.features, "rival_margin": margin_over_rival})

@@ -9,13 +9,14 @@ those it was trained on. Two things widen that:
   estimate and registered again, up to ``max_followups`` times, while the estimate keeps moving to rotations
   not tried yet.
 * **Seeds.** Where a chain of follow-ups does not converge, the next one starts from a rotation that covers what
-  the model cannot assume away: any rotation (SO(3): the 4 rotations that align the clouds' principal axes,
-  then the 24 of the cube group, at most 62° from any rotation) or, for gravity-aligned LiDAR, yaw steps about
-  the up axis.
+  the model cannot assume away: any rotation (SO(3): first the rotations between the clouds' plane frames, best
+  overlap first (:mod:`.manhattan`), then the 4 rotations that align the clouds' principal axes and the 24 of the
+  cube group, at most 62° from any rotation) or, for gravity-aligned LiDAR, yaw steps about the up axis.
 * **Rivals.** Rooms and streets are often nearly symmetric, and a half-turned source can fit almost as well as
   the right one. Any success but a first pass of ``DECISIVE`` confidence is therefore checked against its
-  half-turns about the reference's principal axes and the principal-axes alignments (``rival_rotations``), and
-  the answer's confidence is capped by its margin over the best distinct rival (``confidence.with_rivals``).
+  half-turns about the reference's principal axes and the principal-axes alignments (``rival_rotations``; with
+  plane frames ``PlaneHypotheses.rivals``), and the answer's confidence is capped by its margin over the best
+  distinct rival, both before the search bar (``confidence.with_rivals``).
 * **A higher bar.** Among many hypotheses a wrong one fits well by chance more often than a single pass does,
   so a search pass's confidence is put on the single-pass scale by ``confidence.found_by_search``: it needs
   ``SEARCH_BAR`` (0.65) to count as a success.
