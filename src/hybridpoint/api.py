@@ -454,7 +454,8 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
                 # A success that is not a decisive first pass: look for a rival before settling.
                 R = best.transform[:3, :3]
                 if planes:
-                    plan.check_only(planes.rivals(R))
+                    # Plane-frame rivals are exact twins of a symmetric room: no follow-ups needed.
+                    plan.check_only(planes.rivals(R), max_followups=0)
                 else:
                     plan.check_only(rs.rival_rotations(R, ref_pts, src_pts, space == "yaw"))
                 checking = True
