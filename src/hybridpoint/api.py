@@ -435,10 +435,10 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
     log = [_log_entry(np.eye(3), best, best_verdict, "first")]
     # (estimate, verdict, confidence before found_by_search): rivals are compared on the criterion's own scale,
     # so a first pass and a search pass that fit equally well are a tie.
-    candidates = [(best, best_verdict, best_verdict.confidence)]
+    best_raw = best_verdict.confidence
+    candidates = [(best, best_verdict, best_raw)]
     if mode == "on" or (mode == "auto" and best_verdict.confidence < rs.DECISIVE):
         center = src_pts.astype(np.float64).mean(axis=0)
-        best_raw = best_verdict.confidence
         planes = _plane_hypotheses(ref_pts, src_pts, cfg, timings) if space == "so3" else None
         if space == "yaw":
             seeds = rs.yaw_hypotheses()

@@ -23,6 +23,9 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from ..data.grid import grid_subsample
+from .confidence import RIVAL_MIN_DEGREES
+from .metrics import relative_rotation_error
+from .rotation_search import half_turns
 
 NORMAL_GRID = 2.0  # normals on a grid of this many model input voxels
 CELL = 6.0  # the overlap grid's cell, in model input voxels
@@ -42,11 +45,10 @@ _CUBE = Rotation.create_group("O").as_matrix()  # (24, 3, 3)
 @dataclass
 class PlaneFrame:
     """A cloud's plane directions: ``axes`` (3, 3), columns the strongest direction, the strongest one at right
-    angles to it and their cross product; ``support`` (3,) normals along each; ``free`` when the second
-    direction is too weakly supported to fix the frame's turn about the first."""
+    angles to it and their cross product; ``free`` when the second direction is too weakly supported to fix the
+    frame's turn about the first."""
 
     axes: np.ndarray
-    support: np.ndarray
     free: bool
 
 
@@ -98,9 +100,7 @@ def plane_frame(normals: np.ndarray) -> PlaneFrame | None:
     d2, c2 = _mean_direction(n, _DIRECTIONS[np.argmax(np.where(at_right_angles, votes, -1))])
     d2 = d2 - (d2 @ d1) * d1
     d2 /= np.linalg.norm(d2)
-    d3 = np.cross(d1, d2)
-    c3 = int((np.abs(n @ d3) > np.cos(np.radians(ALIGNED_DEGREES))).sum())
-    return PlaneFrame(np.stack([d1, d2, d3], axis=1), np.array([c1, c2, c3]), c2 < SECOND_AXIS_SHARE * c1)
+    return PlaneFrame(np.stack([d1, d2, np.cross(d1, d2)], axis=1), c2 < SECOND_AXIS_SHARE * c1)
 
 
 def _about_x(degrees: float) -> np.ndarray:
@@ -173,13 +173,11 @@ class PlaneHypotheses:
     rotations: list[np.ndarray]
     ref_axes: np.ndarray
 
-    def rivals(self, R: np.ndarray, count: int = 2, min_degrees: float = 15.0) -> list[np.ndarray]:
+    def rivals(self, R: np.ndarray, count: int = 2, min_degrees: float = RIVAL_MIN_DEGREES) -> list[np.ndarray]:
         """Where a twin of the estimate R (3, 3) would be: its half-turns about the reference's plane axes, then
         the ``count`` best-overlapping hypotheses at least ``min_degrees`` from R."""
-        half_turns = [Rotation.from_rotvec(np.pi * a).as_matrix() @ R for a in self.ref_axes.T]
-        others = [H for H in self.rotations
-                  if np.degrees(Rotation.from_matrix(H.T @ R).magnitude()) >= min_degrees][:count]
-        return half_turns + others
+        others = [H for H in self.rotations if relative_rotation_error(H, R) >= min_degrees][:count]
+        return half_turns(R, self.ref_axes.T) + others
 
 
 def plane_hypotheses(ref: np.ndarray, src: np.ndarray, grid: float, cell: float) -> PlaneHypotheses | None:

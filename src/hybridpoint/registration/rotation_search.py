@@ -104,7 +104,12 @@ def symmetric_alternatives(R: np.ndarray, ref: np.ndarray, vertical_only: bool =
         q = np.asarray(ref, dtype=np.float64)
         q = q - q.mean(axis=0)
         axes = list(np.linalg.eigh(q.T @ q)[1].T)
-    return [Rotation.from_rotvec(np.pi * a).as_matrix() @ R for a in axes]
+    return half_turns(R, axes)
+
+
+def half_turns(R: np.ndarray, axes: Any) -> list[np.ndarray]:
+    """(3, 3) rotations R followed by half a turn about each unit axis in ``axes`` (an iterable of (3,))."""
+    return [Rotation.from_rotvec(np.pi * np.asarray(a)).as_matrix() @ R for a in axes]
 
 
 def rival_rotations(R: np.ndarray, ref: np.ndarray, src: np.ndarray, vertical_only: bool = False) -> list[np.ndarray]:
