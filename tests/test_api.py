@@ -418,7 +418,6 @@ def test_a_room_search_starts_from_the_plane_frame_hypotheses_and_stops_at_its_b
     seed follows the plane hypotheses' order, and a search that never succeeds stops at PLANE_MAX_PASSES."""
     import hybridpoint.api as api
     from hybridpoint.registration import confidence as C
-    from hybridpoint.registration import manhattan
     from hybridpoint.registration import rotation_search as rs
 
     src, ref, _ = room_pair(0)
@@ -434,10 +433,9 @@ def test_a_room_search_starts_from_the_plane_frame_hypotheses_and_stops_at_its_b
     monkeypatch.setattr(api, "_estimate", scripted)
     monkeypatch.setattr(C.Assessor, "assess", lambda self, *a, **k: C.Assessment(0.0, False, "weak", {}))
     result = hybridpoint.register(src, ref, tiny_model, rotation_search="auto", refine=None)
-    v = tiny_model.cfg.pyramid.init_voxel_size
     ref_pts, _ = api.prepare_cloud(ref, "ref", tiny_model.cfg)
     src_pts, _ = api.prepare_cloud(src, "src", tiny_model.cfg)
-    planes = manhattan.plane_hypotheses(ref_pts, src_pts, manhattan.NORMAL_GRID * v, manhattan.CELL * v)
+    planes = api._plane_hypotheses(ref_pts, src_pts, tiny_model.cfg, {})
     seeds = [np.asarray(e["rotation"]) for e in result.search_log[1:]]
     assert [e["role"] for e in result.search_log[1:]] == ["seed"] * len(seeds)
     np.testing.assert_allclose(seeds[: len(planes.rotations)], planes.rotations[: len(seeds)], atol=1e-9)
