@@ -10,6 +10,8 @@ comparison.
 
     python benchmarks/calibrate_confidence.py collect --kind indoor --pairs 6 --out runs/calib/indoor.jsonl
     python benchmarks/calibrate_confidence.py fit runs/calib/indoor.jsonl runs/calib/outdoor.jsonl
+
+``--overlap 0.1 0.3 --pair-seed 9300`` draws 3DLoMatch-like indoor pairs instead of the held-out set (0.3-1.0).
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ from scipy.optimize import minimize
 from scipy.spatial.transform import Rotation
 
 import hybridpoint
+from hybridpoint.data.synthetic import SyntheticPairDataset
 from hybridpoint.registration.confidence import SEARCH_BAR, confidence_from_features
 from hybridpoint.registration.metrics import isotropic_transform_error, rmse_src
 from hybridpoint.registration.rotation_search import rotation_about
@@ -54,7 +57,12 @@ def collect(args: argparse.Namespace) -> None:
     if out.exists():
         done = {(r["case"], r["angle"]) for r in map(json.loads, out.read_text().splitlines()) if r}
     cases = []
-    pairs = held_out_pairs(args.kind, args.pairs, cache_root=args.cache)
+    if args.overlap is None:
+        pairs = held_out_pairs(args.kind, args.pairs, cache_root=args.cache)
+    else:
+        lo, hi = args.overlap
+        pairs = SyntheticPairDataset("indoor", args.pairs, seed=args.pair_seed, overlap_range=(lo, hi),
+                                     cache_dir=Path(args.cache) / f"indoor_overlap_{lo}_{hi}_{args.pair_seed}")
     for i in range(args.pairs):
         cases += [(f"pair{i}", a, i) for a in args.angles]
     if args.negatives:
@@ -142,6 +150,9 @@ def main() -> None:
     c.add_argument("--kind", choices=["indoor", "outdoor"], required=True)
     c.add_argument("--weights", default=None, help="default: the shipped model of --kind")
     c.add_argument("--pairs", type=int, default=6)
+    c.add_argument("--overlap", type=float, nargs=2, metavar=("LO", "HI"), default=None,
+                   help="indoor pairs of this overlap instead of the held-out set (e.g. 0.1 0.3: 3DLoMatch-like)")
+    c.add_argument("--pair-seed", type=int, default=9300, help="seed of the --overlap pairs (not a training seed)")
     c.add_argument("--angles", type=float, nargs="+", default=[0.0, 120.0])
     c.add_argument("--negatives", type=int, default=6, help="synthetic negative pairs (0: none)")
     c.add_argument("--seed", type=int, default=5)
@@ -152,6 +163,8 @@ def main() -> None:
     f.add_argument("--negative-weight", type=float, default=3.0)
     f.add_argument("--l2", type=float, default=0.1, help="ridge penalty on the standardised weights")
     args = p.parse_args()
+    if args.command == "collect" and args.overlap is not None and args.kind != "indoor":
+        p.error("--overlap applies to indoor pairs (outdoor pairs are set by their distance)")
     collect(args) if args.command == "collect" else fit(args)
 
 

@@ -440,3 +440,36 @@ def test_a_room_search_starts_from_the_plane_frame_hypotheses_and_stops_at_its_b
     assert [e["role"] for e in result.search_log[1:]] == ["seed"] * len(seeds)
     np.testing.assert_allclose(seeds[: len(planes.rotations)], planes.rotations[: len(seeds)], atol=1e-9)
     assert result.num_hypotheses == rs.PLANE_MAX_PASSES and not result.success
+
+
+def test_a_yaw_search_tries_the_best_overlapping_turns_first(tiny_model, monkeypatch):
+    """Scripted failing passes, yaw space: the seeds are the RANKED_YAW_SEEDS best-overlapping turns about +z,
+    then the 45° steps, each tried once."""
+    import hybridpoint.api as api
+    from hybridpoint.registration import confidence as C
+    from hybridpoint.registration import rotation_search as rs
+
+    src, ref, _ = room_pair(0)
+    real = api._estimate
+    outputs: list = []
+
+    def scripted(*args, **kwargs):
+        if not outputs:
+            outputs.append(real(*args, **kwargs))
+        return api._Estimate(np.eye(4), outputs[0].ref_corr, outputs[0].src_corr, outputs[0].scores,
+                             outputs[0].out, "no agreement")
+
+    monkeypatch.setattr(api, "_estimate", scripted)
+    monkeypatch.setattr(C.Assessor, "assess", lambda self, *a, **k: C.Assessment(0.0, False, "weak", {}))
+    result = hybridpoint.register(src, ref, tiny_model, rotation_search="auto", search_space="yaw", refine=None)
+    ref_pts, _ = api.prepare_cloud(ref, "ref", tiny_model.cfg)
+    src_pts, _ = api.prepare_cloud(src, "src", tiny_model.cfg)
+    ranked = api._ranked_yaw_turns(ref_pts, src_pts, tiny_model.cfg, {})[:rs.RANKED_YAW_SEEDS]
+    expected = [R for k, R in enumerate(ranked) if rs.relative_rotation_error(R, np.eye(3)) >= 8.0
+                and all(rs.relative_rotation_error(R, Q) >= 8.0 for Q in ranked[:k])]
+    seeds = [np.asarray(e["rotation"]) for e in result.search_log[1:]]
+    assert [e["role"] for e in result.search_log[1:]] == ["seed"] * len(seeds)
+    np.testing.assert_allclose(seeds[: len(expected)], expected, atol=1e-9)
+    assert all(np.allclose(R[2], [0.0, 0.0, 1.0]) for R in seeds)  # about +z only
+    assert len(seeds) > len(expected)  # the 45° steps follow
+    assert "yaw_hypotheses" in result.timings

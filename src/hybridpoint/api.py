@@ -441,12 +441,12 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
         center = src_pts.astype(np.float64).mean(axis=0)
         planes = _plane_hypotheses(ref_pts, src_pts, cfg, timings) if space == "so3" else None
         if space == "yaw":
-            seeds = rs.yaw_hypotheses()
+            seeds = _ranked_yaw_turns(ref_pts, src_pts, cfg, timings)[:rs.RANKED_YAW_SEEDS] + rs.yaw_hypotheses()
         else:
             seeds = (planes.rotations if planes else []) + rs.so3_hypotheses(ref_pts, src_pts)
-        # Plane-frame seeds start a few degrees from their answer: one follow-up is enough for them.
+        # Ranked seeds (plane frames, yaw overlap) start a few degrees from their answer: one follow-up is enough.
         plan = (rs.SearchPlan(seeds, max_followups=1, max_passes=rs.PLANE_MAX_PASSES) if planes
-                else rs.SearchPlan(seeds))
+                else rs.SearchPlan(seeds, max_followups=1) if space == "yaw" else rs.SearchPlan(seeds))
         plan.follow(None if best.failed else best.transform[:3, :3])
         checking = False
         while True:
@@ -484,6 +484,17 @@ def _plane_hypotheses(ref_pts: np.ndarray, src_pts: np.ndarray, cfg: Config, tim
     planes = manhattan.plane_hypotheses(ref_pts, src_pts, manhattan.NORMAL_GRID * v, manhattan.CELL * v)
     timings["plane_hypotheses"] = time.perf_counter() - t0
     return planes
+
+
+def _ranked_yaw_turns(ref_pts: np.ndarray, src_pts: np.ndarray, cfg: Config, timings: dict) -> list[np.ndarray]:
+    """:func:`.registration.manhattan.ranked_yaw_turns` at the model's grid."""
+    from .registration import manhattan
+
+    t0 = time.perf_counter()
+    v = cfg.pyramid.init_voxel_size
+    turns = manhattan.ranked_yaw_turns(ref_pts, src_pts, manhattan.NORMAL_GRID * v, manhattan.CELL * v)
+    timings["yaw_hypotheses"] = time.perf_counter() - t0
+    return turns
 
 
 def _against_rivals(best: "_Estimate", verdict, best_raw: float, candidates: list, acceptance_radius: float):

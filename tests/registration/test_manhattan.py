@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -72,3 +74,18 @@ def test_rivals_are_half_turns_about_the_plane_axes_then_distinct_hypotheses():
         half = Rotation.from_matrix(rival @ estimate.T)
         assert np.isclose(half.magnitude(), np.pi) and abs(half.as_rotvec() @ axis) > np.pi - 1e-6
     assert all(_degrees(H, estimate) >= 15.0 for H in rivals[3:])
+
+
+def test_yaw_turns_rank_the_true_one_first_for_a_turned_street():
+    from hybridpoint.data.io import read_points
+
+    samples = Path(__file__).resolve().parents[2] / "samples"
+    src, ref = read_points(samples / "street_src.ply"), read_points(samples / "street_ref.ply")
+    T_gt = np.loadtxt(samples / "street_gt.txt")
+    for degrees in (90.0, 135.0, 180.0):
+        turn = Rotation.from_euler("z", degrees, degrees=True).as_matrix()
+        turns = mh.ranked_yaw_turns(ref, src @ turn.T, 0.6, 1.8)
+        assert len(turns) == 36 and all(np.allclose(R[2], [0.0, 0.0, 1.0]) for R in turns)  # about +z only
+        truth = T_gt[:3, :3] @ turn.T  # maps the turned source's orientation onto the reference's
+        errors = [_degrees(R, truth) for R in turns]
+        assert errors[0] == min(errors) and errors[0] <= mh.YAW_STEP_DEGREES / 2 + 1.0, errors[:3]

@@ -8,6 +8,9 @@ the 24 rotations of the cube group taken between the two frames. Where a cloud s
 grids in the reference's frame, one channel per plane direction (floor on floor, wall on wall) and one for the
 other points, cross-correlated over all translations by FFT.
 
+Gravity-aligned LiDAR scans (the yaw search) only turn about the vertical: there every ``YAW_STEP_DEGREES`` turn
+is ranked the same way (:func:`ranked_yaw_turns`), in a frame of the reference's ground and strongest facade.
+
 The rotation search (:mod:`.rotation_search`) registers the source turned by these hypotheses first, best
 ranked first: the model then starts a few degrees from the answer instead of up to 62° (the cube grid alone).
 Clouds with too little planar structure (an object, a sphere) give no hypotheses.
@@ -39,6 +42,7 @@ TURN_DEGREES = 45.0  # steps about a free axis
 CHANNEL_DEGREES = 20.0  # a point joins its direction's channel within this angle
 OTHER_WEIGHT = 0.3  # weight of the channel of non-planar points in the overlap score
 MAX_CELLS_PER_AXIS = 160
+YAW_STEP_DEGREES = 10.0  # the yaw turns ranked (the outdoor model tolerates tens of degrees)
 _CUBE = Rotation.create_group("O").as_matrix()  # (24, 3, 3)
 
 
@@ -150,16 +154,19 @@ def overlap_scores(ref: tuple[np.ndarray, np.ndarray, np.ndarray], src: tuple[np
     q_ref = q_ref - q_ref.min(axis=0)
     src_diameter = 2.0 * float(np.linalg.norm(src[0] - src[0].mean(axis=0), axis=1).max())  # any turn fits in it
     cell = max(cell, (np.linalg.norm(q_ref.max(axis=0)) + src_diameter) / MAX_CELLS_PER_AXIS)  # bounds memory
-    ext = np.floor(q_ref.max(axis=0) / cell).astype(int) + 1 + int(src_diameter / cell) + 1
+    turned = []  # (points, channels) of the source turned by each rotation, in the reference frame's axes
+    for R in rotations:
+        M = R.T @ frame  # (3, 3): src coordinates, turned by R, in the reference frame's axes
+        q = src[0] @ M
+        turned.append((q - q.min(axis=0), _channels(q, src[1] @ M, src[2])))
+    src_ext = np.max([q.max(axis=0) for q, _ in turned], axis=0)  # (3,) over all turns (yaw: flat in z)
+    ext = np.floor(q_ref.max(axis=0) / cell).astype(int) + np.floor(src_ext / cell).astype(int) + 2
     shape = tuple(fft.next_fast_len(int(n), real=True) for n in ext)  # room for every shift: no wrap-around
     axes = (1, 2, 3)
     ref_spectrum = fft.rfftn(_occupancy(q_ref, ch_ref, cell, shape), axes=axes) * weights
     scores = []
-    for R in rotations:
-        M = R.T @ frame  # (3, 3): src coordinates, turned by R, in the reference frame's axes
-        q = src[0] @ M
-        q = q - q.min(axis=0)
-        src_spectrum = fft.rfftn(_occupancy(q, _channels(q, src[1] @ M, src[2]), cell, shape), axes=axes)
+    for q, channels in turned:
+        src_spectrum = fft.rfftn(_occupancy(q, channels, cell, shape), axes=axes)
         corr = fft.irfftn((ref_spectrum * np.conj(src_spectrum)).sum(axis=0), s=shape, axes=(0, 1, 2))
         scores.append(float(corr.max()))
     return np.array(scores)
@@ -190,3 +197,25 @@ def plane_hypotheses(ref: np.ndarray, src: np.ndarray, grid: float, cell: float)
     rotations = frame_rotations(*frames)
     scores = overlap_scores(ref_n, src_n, frames[0].axes, rotations, cell)
     return PlaneHypotheses([rotations[i] for i in np.argsort(-scores, kind="stable")], frames[0].axes)
+
+
+def _yaw_frame(normals: np.ndarray) -> np.ndarray:
+    """(3, 3) columns: the strongest horizontal direction among the (P, 3) planar normals (facades), the one at
+    right angles to it, and +z (the ground); the world axes when no normal is horizontal."""
+    horizontal = normals[np.abs(normals[:, 2]) < np.sin(np.radians(ALIGNED_DEGREES))]
+    if len(horizontal) == 0:
+        return np.eye(3)
+    angles = np.arctan2(horizontal[:, 1], horizontal[:, 0]) % np.pi
+    counts, edges = np.histogram(angles, bins=int(180 / YAW_STEP_DEGREES) * 2, range=(0.0, np.pi))
+    a = 0.5 * (edges[np.argmax(counts)] + edges[np.argmax(counts) + 1])
+    return Rotation.from_euler("z", a).as_matrix()
+
+
+def ranked_yaw_turns(ref: np.ndarray, src: np.ndarray, grid: float, cell: float) -> list[np.ndarray]:
+    """(3, 3) turns about +z every ``YAW_STEP_DEGREES``, best overlap first (ground on ground, facade on
+    facade). ``grid``: the voxel for normals; ``cell``: the overlap grid's cell."""
+    ref_n, src_n = planar_normals(ref, grid), planar_normals(src, grid)
+    turns = [Rotation.from_euler("z", a, degrees=True).as_matrix()
+             for a in np.arange(0.0, 360.0 - 1e-9, YAW_STEP_DEGREES)]
+    scores = overlap_scores(ref_n, src_n, _yaw_frame(ref_n[1][ref_n[2]]), turns, cell)
+    return [turns[i] for i in np.argsort(-scores, kind="stable")]

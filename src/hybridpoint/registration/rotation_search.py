@@ -11,7 +11,8 @@ those it was trained on. Two things widen that:
 * **Seeds.** Where a chain of follow-ups does not converge, the next one starts from a rotation that covers what
   the model cannot assume away: any rotation (SO(3): first the rotations between the clouds' plane frames, best
   overlap first (:mod:`.manhattan`), then the 4 rotations that align the clouds' principal axes and the 24 of the
-  cube group, at most 62° from any rotation) or, for gravity-aligned LiDAR, yaw steps about the up axis.
+  cube group, at most 62° from any rotation) or, for gravity-aligned LiDAR, the ``RANKED_YAW_SEEDS`` turns about
+  the up axis that let the clouds overlap best (:func:`.manhattan.ranked_yaw_turns`), then 45° yaw steps.
 * **Rivals.** Rooms and streets are often nearly symmetric, and a half-turned source can fit almost as well as
   the right one. Any success but a first pass of ``DECISIVE`` confidence is therefore checked against its
   half-turns about the reference's principal axes and the principal-axes alignments (``rival_rotations``; with
@@ -40,6 +41,7 @@ MODES = ("auto", "on", "off")
 DECISIVE = 0.9  # a first pass this confident ends "auto"; any other success is checked against rivals
 MAX_PASSES = 48  # network passes a search may run (the first one included)
 PLANE_MAX_PASSES = 32  # the same when the clouds' plane frames give precise seeds
+RANKED_YAW_SEEDS = 4  # yaw search: the best-overlapping turns tried before the 45° steps
 
 
 def normalize_mode(rotation_search: Any) -> str:
