@@ -184,14 +184,13 @@ def result_fields(result: Any) -> dict[str, Any]:
             "message": getattr(result, "message", "") or None}
 
 
-def warm_up(lists: list[str], negatives: bool) -> None:
+def warm_up(lists: list[str], negative_kinds: list[str]) -> None:
     """Load the shipped models the default call will pick, so no pair's time includes loading them."""
     try:
         from hybridpoint.api import shipped_model
     except ImportError:
         return
-    kinds = {"outdoor" if name in OUTDOOR else "indoor" for name in lists} | ({"indoor", "outdoor"} if negatives
-                                                                                 else set())
+    kinds = {"outdoor" if name in OUTDOOR else "indoor" for name in lists} | set(negative_kinds)
     for kind in sorted(kinds):
         shipped_model(kind)
 
@@ -335,6 +334,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ransac-iterations", type=int, default=100000)
     p.add_argument("--negatives", action="store_true", help="also run ours on the synthetic negatives")
     p.add_argument("--negatives-per-case", type=int, default=2, help="negative pairs per case and kind (2)")
+    p.add_argument("--negative-kinds", nargs="+", choices=["indoor", "outdoor"], default=["indoor", "outdoor"],
+                   help="which negatives --negatives runs (both)")
     p.add_argument("--register-kwargs", default="{}", help="JSON object of extra hybridpoint.register keywords")
     p.add_argument("--seed", type=int, default=0, help="rotation axes and negatives (0)")
     p.add_argument("--out", default=None, help="append one JSON line per run to this file")
@@ -372,7 +373,7 @@ def main(argv: list[str] | None = None) -> None:
 
     from hybridpoint.errors import ConfigError
 
-    warm_up(args.lists, args.negatives)
+    warm_up(args.lists, args.negative_kinds if args.negatives else [])
     started = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
     rec = Recorder(out, {"run": started, "register_kwargs": kwargs, "seed": args.seed})
     try:
@@ -405,6 +406,8 @@ def main(argv: list[str] | None = None) -> None:
             from hybridpoint.data.synthetic.negatives import INDOOR_CASES, OUTDOOR_CASES, negative_pairs
 
             for kind, names in (("indoor", INDOOR_CASES), ("outdoor", OUTDOOR_CASES)):
+                if kind not in args.negative_kinds:
+                    continue
                 for pair in negative_pairs(kind, args.negatives_per_case * len(names), args.seed):
                     result, error, secs = run_ours(pair["src_points"], pair["ref_points"], kwargs)
                     rec.add({"section": "negatives", "kind": kind, "case": pair["case"], "name": pair["name"],

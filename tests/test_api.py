@@ -473,3 +473,36 @@ def test_a_yaw_search_tries_the_best_overlapping_turns_first(tiny_model, monkeyp
     assert all(np.allclose(R[2], [0.0, 0.0, 1.0]) for R in seeds)  # about +z only
     assert len(seeds) > len(expected)  # the 45° steps follow
     assert "yaw_hypotheses" in result.timings
+
+
+def test_a_first_pass_that_did_not_succeed_waits_behind_the_best_ranked_seed(tiny_model, monkeypatch):
+    """Scripted: the first pass ends 100° about z and fails, every later pass fails. With ranked (yaw) seeds the
+    search tries the best-ranked turn first and that estimate second, as a seed."""
+    import hybridpoint.api as api
+    from hybridpoint.registration import confidence as C
+    from hybridpoint.registration import rotation_search as rs
+
+    src, ref, _ = room_pair(0)
+    real = api._estimate
+    calls: list = []
+
+    def scripted(*args, **kwargs):
+        out = real(*args, **kwargs) if not calls else calls[0]
+        calls.append(out)
+        if len(calls) == 1:
+            first = _estimate_at(100.0, out.src_corr)
+            first.out = out.out
+            return first
+        return api._Estimate(np.eye(4), out.ref_corr, out.src_corr, out.scores, out.out, "no agreement")
+
+    monkeypatch.setattr(api, "_estimate", scripted)
+    monkeypatch.setattr(C.Assessor, "assess", lambda self, *a, **k: C.Assessment(0.0, False, "weak", {}))
+    ref_pts, _ = api.prepare_cloud(ref, "ref", tiny_model.cfg)
+    src_pts, _ = api.prepare_cloud(src, "src", tiny_model.cfg)
+    best_ranked = next(R for R in api._ranked_yaw_turns(ref_pts, src_pts, tiny_model.cfg, {})
+                       if rs.relative_rotation_error(R, np.eye(3)) >= 8.0)
+    result = hybridpoint.register(src, ref, tiny_model, rotation_search="auto", search_space="yaw", refine=None)
+    log = result.search_log
+    assert [e["role"] for e in log[:3]] == ["first", "seed", "seed"]
+    np.testing.assert_allclose(log[1]["rotation"], best_ranked, atol=1e-9)
+    assert abs(log[2]["angle"] - 100.0) < 1e-6  # the first pass's estimate

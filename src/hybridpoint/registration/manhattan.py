@@ -94,7 +94,9 @@ def plane_frame(normals: np.ndarray) -> PlaneFrame | None:
     if len(normals) < MIN_PLANAR:
         return None
     n = normals[:: max(1, len(normals) // 6000)]
-    votes = (np.abs(n @ _DIRECTIONS.T) > np.cos(np.radians(ALIGNED_DEGREES))).sum(axis=0)  # (3000,)
+    # Normals within ALIGNED_DEGREES of ±d, for every direction d: |n·d| > cos θ ⇔ chord(d, ±n) < √(2 - 2 cos θ).
+    chord = np.sqrt(2.0 - 2.0 * np.cos(np.radians(ALIGNED_DEGREES)))
+    votes = cKDTree(np.concatenate([n, -n])).query_ball_point(_DIRECTIONS, chord, return_length=True)  # (3000,)
     d1, c1 = _mean_direction(n, _DIRECTIONS[np.argmax(votes)])
     if c1 < FIRST_AXIS_SHARE * len(n):
         return None

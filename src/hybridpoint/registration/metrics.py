@@ -173,7 +173,8 @@ def evaluate_registration(src_points: ArrayLike, ref_points: ArrayLike, max_corr
     tree = ref_tree if ref_tree is not None else cKDTree(_f64(ref_points))
     if len(src) == 0:
         return 0.0, 0.0, np.zeros((0, 2), dtype=np.int64)
-    dist, idx = tree.query(src, k=1, distance_upper_bound=float(max_correspondence_distance))
+    # workers=-1: the queries are independent, so any number of threads gives the same pairs.
+    dist, idx = tree.query(src, k=1, distance_upper_bound=float(max_correspondence_distance), workers=-1)
     hit = np.isfinite(dist)
     pairs = np.stack([np.flatnonzero(hit), idx[hit]], axis=1).astype(np.int64)
     rmse = float(np.sqrt(np.mean(dist[hit] ** 2))) if hit.any() else 0.0

@@ -149,10 +149,11 @@ def _grid(points: np.ndarray, voxel_size: float | None) -> np.ndarray:
     if not voxel_size:
         return points
     keys = np.floor((points - points.min(0)) / voxel_size).astype(np.int64)
-    _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
-    inverse = inverse.reshape(-1)
-    sums = np.zeros((len(counts), 3))
-    np.add.at(sums, inverse, points)
+    dims = keys.max(axis=0) + 1
+    # One int64 per voxel, in the same lexicographic order as the rows (np.unique(axis=0) sorts 10x slower).
+    packed = (keys[:, 0] * dims[1] + keys[:, 1]) * dims[2] + keys[:, 2]
+    _, inverse, counts = np.unique(packed, return_inverse=True, return_counts=True)
+    sums = np.stack([np.bincount(inverse, weights=points[:, i], minlength=len(counts)) for i in range(3)], axis=1)
     return sums / counts[:, None]
 
 

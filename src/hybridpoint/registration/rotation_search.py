@@ -7,7 +7,8 @@ those it was trained on. Two things widen that:
 * **Follow-ups.** A pass that is not confident is often roughly right in rotation (tens of degrees off), and the
   model is at its best on a source already facing the reference. So the source is turned by the pass's own
   estimate and registered again, up to ``max_followups`` times, while the estimate keeps moving to rotations
-  not tried yet.
+  not tried yet. Where ranked seeds exist (plane frames, yaw overlap), the first pass's estimate waits behind
+  the best-ranked seed, which is the better bet when that pass did not succeed.
 * **Seeds.** Where a chain of follow-ups does not converge, the next one starts from a rotation that covers what
   the model cannot assume away: any rotation (SO(3): first the rotations between the clouds' plane frames, best
   overlap first (:mod:`.manhattan`), then the 4 rotations that align the clouds' principal axes and the 24 of the
@@ -177,6 +178,10 @@ class SearchPlan:
         self._seeds, self._seed_role = list(rotations), "rival"
         if max_followups is not None:
             self.max_followups = max_followups
+
+    def insert_seed(self, R: np.ndarray, position: int) -> None:
+        """Try R as the seed at ``position`` of the remaining seeds (0: next)."""
+        self._seeds.insert(position, R)
 
     def follow(self, estimated: np.ndarray | None) -> None:
         """Report the rotation estimated by the pass just run (None if it failed)."""
