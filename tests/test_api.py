@@ -477,7 +477,7 @@ def test_a_yaw_search_tries_the_best_overlapping_turns_first(tiny_model, monkeyp
 
 def test_a_first_pass_that_did_not_succeed_waits_behind_the_best_ranked_seed(tiny_model, monkeypatch):
     """Scripted: the first pass ends 100° about z and fails, every later pass fails. With ranked (yaw) seeds the
-    search tries the best-ranked turn first and that estimate second, as a seed."""
+    search tries the best-ranked turn first and the first pass's follow-up second."""
     import hybridpoint.api as api
     from hybridpoint.registration import confidence as C
     from hybridpoint.registration import rotation_search as rs
@@ -503,6 +503,6 @@ def test_a_first_pass_that_did_not_succeed_waits_behind_the_best_ranked_seed(tin
                        if rs.relative_rotation_error(R, np.eye(3)) >= 8.0)
     result = hybridpoint.register(src, ref, tiny_model, rotation_search="auto", search_space="yaw", refine=None)
     log = result.search_log
-    assert [e["role"] for e in log[:3]] == ["first", "seed", "seed"]
+    assert [e["role"] for e in log[:3]] == ["first", "seed", "follow-up"]
     np.testing.assert_allclose(log[1]["rotation"], best_ranked, atol=1e-9)
     assert abs(log[2]["angle"] - 100.0) < 1e-6  # the first pass's estimate

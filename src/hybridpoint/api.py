@@ -446,11 +446,11 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
             seeds = (planes.rotations if planes else []) + rs.so3_hypotheses(ref_pts, src_pts)
         # Ranked seeds (plane frames, yaw overlap) start a few degrees from their answer: one follow-up is enough.
         ranked = bool(planes) or space == "yaw"
-        plan = (rs.SearchPlan(seeds, max_followups=1, max_passes=rs.PLANE_MAX_PASSES) if planes
-                else rs.SearchPlan(seeds, max_followups=1) if ranked else rs.SearchPlan(seeds))
+        plan = rs.SearchPlan(seeds, max_followups=1 if ranked else 3,
+                             max_passes=rs.PLANE_MAX_PASSES if planes else rs.MAX_PASSES)
         if ranked and not best.failed:
             # The best-ranked seed is a better bet than where a pass that did not succeed ended up: try it first.
-            plan.insert_seed(best.transform[:3, :3], position=1)
+            plan.defer_followup(best.transform[:3, :3])
         else:
             plan.follow(None if best.failed else best.transform[:3, :3])
         checking = False

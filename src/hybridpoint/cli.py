@@ -53,7 +53,8 @@ DeviceOpt = typer.Option(None, "--device", help="cpu, cuda, cuda:1 ... (default:
 ScaleOpt = typer.Option(1.0, "--scale", help="Multiply coordinates by this first (0.001 for millimetres).")
 RotationSearchOpt = typer.Option(
     None, "--rotation-search", help="auto (default, or $HYBRIDPOINT_ROTATION_SEARCH): when the first pass is not "
-    "confident, also try the source turned (any rotation indoors, yaw steps outdoors) and keep the most confident; "
+    "confident, also try the source turned (any rotation indoors, turns about the vertical outdoors) and keep the most "
+    "confident; "
     "on: always; off: one pass (the paper).")
 RefineOpt = typer.Option("gicp", "--refine", help="Local refinement after the model: gicp (default), icp "
                          "(point-to-plane) or none (the model's transform as is).")

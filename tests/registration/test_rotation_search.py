@@ -86,6 +86,23 @@ def test_search_plan_follows_an_estimate_before_the_next_seed():
     assert plan.next() is None
 
 
+def test_a_deferred_follow_up_runs_after_the_next_seed_as_the_same_chain():
+    plan = rs.SearchPlan([_about_z(180.0), _about_z(90.0)], max_followups=1)
+    plan.defer_followup(_about_z(40.0))  # the first pass's estimate, behind the best seed
+    assert np.allclose(plan.next(), _about_z(180.0)) and plan.role == "seed"
+    plan.follow(_about_z(150.0))  # the seed's own follow-up comes first
+    assert np.allclose(plan.next(), _about_z(150.0)) and plan.role == "follow-up"
+    plan.follow(None)
+    assert np.allclose(plan.next(), _about_z(40.0)) and plan.role == "follow-up"
+    plan.follow(_about_z(60.0))  # depth 1 of max 1: the chain ends, as after follow()
+    assert np.allclose(plan.next(), _about_z(90.0)) and plan.role == "seed"
+    rivals = rs.SearchPlan([_about_z(180.0)], max_followups=1)
+    rivals.defer_followup(_about_z(40.0))
+    rivals.next()
+    rivals.check_only([_about_z(200.0)])  # a success: the rival check replaces what was queued
+    assert np.allclose(rivals.next(), _about_z(200.0)) and rivals.next() is None
+
+
 def test_search_plan_skips_seeds_near_tried_rotations_and_limits_chains():
     plan = rs.SearchPlan([_about_z(45.0), _about_z(120.0)], max_followups=2, revisit_degrees=10.0)
     plan.follow(_about_z(50.0))

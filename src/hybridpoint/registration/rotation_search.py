@@ -7,7 +7,7 @@ those it was trained on. Two things widen that:
 * **Follow-ups.** A pass that is not confident is often roughly right in rotation (tens of degrees off), and the
   model is at its best on a source already facing the reference. So the source is turned by the pass's own
   estimate and registered again, up to ``max_followups`` times, while the estimate keeps moving to rotations
-  not tried yet. Where ranked seeds exist (plane frames, yaw overlap), the first pass's estimate waits behind
+  not tried yet. Where ranked seeds exist (plane frames, yaw overlap), the first pass's follow-up waits behind
   the best-ranked seed, which is the better bet when that pass did not succeed.
 * **Seeds.** Where a chain of follow-ups does not converge, the next one starts from a rotation that covers what
   the model cannot assume away: any rotation (SO(3): first the rotations between the clouds' plane frames, best
@@ -30,6 +30,7 @@ the network runs again.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -150,6 +151,18 @@ def rotate_source(batch: dict, R: np.ndarray, center: np.ndarray) -> dict:
     return {**batch, "points": points}
 
 
+@dataclass
+class _Deferred:
+    """A follow-up queued among the seeds (``SearchPlan.defer_followup``), at its chain ``depth``."""
+
+    rotation: np.ndarray
+    depth: int
+
+
+def _rotation(item: np.ndarray | _Deferred) -> np.ndarray:
+    return item.rotation if isinstance(item, _Deferred) else item
+
+
 class SearchPlan:
     """Which source rotation to register next: the follow-up of the last pass, else the next seed.
 
@@ -179,9 +192,11 @@ class SearchPlan:
         if max_followups is not None:
             self.max_followups = max_followups
 
-    def insert_seed(self, R: np.ndarray, position: int) -> None:
-        """Try R as the seed at ``position`` of the remaining seeds (0: next)."""
-        self._seeds.insert(position, R)
+    def defer_followup(self, R: np.ndarray, after_seeds: int = 1) -> None:
+        """Queue R, the estimate of the pass just run, as its follow-up, but only after the next ``after_seeds``
+        seeds (and their own follow-ups): the same passes as ``follow(R)``, in another order."""
+        if self._depth < self.max_followups:
+            self._seeds.insert(after_seeds, _Deferred(R, self._depth + 1))
 
     def follow(self, estimated: np.ndarray | None) -> None:
         """Report the rotation estimated by the pass just run (None if it failed)."""
@@ -195,10 +210,14 @@ class SearchPlan:
             R, self._followup = self._followup, None
             self._depth, self.role = self._depth + 1, "follow-up"
         else:
-            while self._seeds and not self._new(self._seeds[0]):
+            while self._seeds and not self._new(_rotation(self._seeds[0])):
                 self._seeds.pop(0)
             if not self._seeds:
                 return None
-            R, self._depth, self.role = self._seeds.pop(0), 0, self._seed_role
+            item = self._seeds.pop(0)
+            if isinstance(item, _Deferred):
+                R, self._depth, self.role = item.rotation, item.depth, "follow-up"
+            else:
+                R, self._depth, self.role = item, 0, self._seed_role
         self._tried.append(R)
         return R
