@@ -413,25 +413,38 @@ def test_a_search_success_is_checked_for_rivals_even_when_decisive(tiny_model, m
     assert result.num_hypotheses == len(roles) < 48
 
 
-def test_a_room_search_starts_from_the_plane_frame_hypotheses_and_stops_at_its_budget(tiny_model, monkeypatch):
-    """Scripted failing passes on a room pair: the first seed is the best-overlap plane-frame rotation, every
-    seed follows the plane hypotheses' order, and a search that never succeeds stops at PLANE_MAX_PASSES."""
+def _script_failing_passes(monkeypatch, first_degrees: float | None = None) -> None:
+    """Every network pass fails ("no agreement") and every verdict is 0, except that with ``first_degrees`` the
+    first pass ends at that turn about z (not failed). One real pass supplies the outputs the result needs."""
     import hybridpoint.api as api
     from hybridpoint.registration import confidence as C
-    from hybridpoint.registration import rotation_search as rs
 
-    src, ref, _ = room_pair(0)
     real = api._estimate
     outputs: list = []
 
     def scripted(*args, **kwargs):
-        if not outputs:
+        first = not outputs
+        if first:
             outputs.append(real(*args, **kwargs))
-        return api._Estimate(np.eye(4), outputs[0].ref_corr, outputs[0].src_corr, outputs[0].scores,
-                             outputs[0].out, "no agreement")  # failed: nothing to follow up
+        out = outputs[0]
+        if first and first_degrees is not None:
+            estimate = _estimate_at(first_degrees, out.src_corr)
+            estimate.out = out.out
+            return estimate
+        return api._Estimate(np.eye(4), out.ref_corr, out.src_corr, out.scores, out.out, "no agreement")
 
     monkeypatch.setattr(api, "_estimate", scripted)
     monkeypatch.setattr(C.Assessor, "assess", lambda self, *a, **k: C.Assessment(0.0, False, "weak", {}))
+
+
+def test_a_room_search_starts_from_the_plane_frame_hypotheses_and_stops_at_its_budget(tiny_model, monkeypatch):
+    """Scripted failing passes on a room pair: the first seed is the best-overlap plane-frame rotation, every
+    seed follows the plane hypotheses' order, and a search that never succeeds stops at PLANE_MAX_PASSES."""
+    import hybridpoint.api as api
+    from hybridpoint.registration import rotation_search as rs
+
+    src, ref, _ = room_pair(0)
+    _script_failing_passes(monkeypatch)  # failed passes: nothing to follow up
     result = hybridpoint.register(src, ref, tiny_model, rotation_search="auto", refine=None)
     ref_pts, _ = api.prepare_cloud(ref, "ref", tiny_model.cfg)
     src_pts, _ = api.prepare_cloud(src, "src", tiny_model.cfg)
@@ -446,21 +459,10 @@ def test_a_yaw_search_tries_the_best_overlapping_turns_first(tiny_model, monkeyp
     """Scripted failing passes, yaw space: the seeds are the RANKED_YAW_SEEDS best-overlapping turns about +z,
     then the 45° steps, each tried once."""
     import hybridpoint.api as api
-    from hybridpoint.registration import confidence as C
     from hybridpoint.registration import rotation_search as rs
 
     src, ref, _ = room_pair(0)
-    real = api._estimate
-    outputs: list = []
-
-    def scripted(*args, **kwargs):
-        if not outputs:
-            outputs.append(real(*args, **kwargs))
-        return api._Estimate(np.eye(4), outputs[0].ref_corr, outputs[0].src_corr, outputs[0].scores,
-                             outputs[0].out, "no agreement")
-
-    monkeypatch.setattr(api, "_estimate", scripted)
-    monkeypatch.setattr(C.Assessor, "assess", lambda self, *a, **k: C.Assessment(0.0, False, "weak", {}))
+    _script_failing_passes(monkeypatch)
     result = hybridpoint.register(src, ref, tiny_model, rotation_search="auto", search_space="yaw", refine=None)
     ref_pts, _ = api.prepare_cloud(ref, "ref", tiny_model.cfg)
     src_pts, _ = api.prepare_cloud(src, "src", tiny_model.cfg)
@@ -479,24 +481,10 @@ def test_a_first_pass_that_did_not_succeed_waits_behind_the_best_ranked_seed(tin
     """Scripted: the first pass ends 100° about z and fails, every later pass fails. With ranked (yaw) seeds the
     search tries the best-ranked turn first and the first pass's follow-up second."""
     import hybridpoint.api as api
-    from hybridpoint.registration import confidence as C
     from hybridpoint.registration import rotation_search as rs
 
     src, ref, _ = room_pair(0)
-    real = api._estimate
-    calls: list = []
-
-    def scripted(*args, **kwargs):
-        out = real(*args, **kwargs) if not calls else calls[0]
-        calls.append(out)
-        if len(calls) == 1:
-            first = _estimate_at(100.0, out.src_corr)
-            first.out = out.out
-            return first
-        return api._Estimate(np.eye(4), out.ref_corr, out.src_corr, out.scores, out.out, "no agreement")
-
-    monkeypatch.setattr(api, "_estimate", scripted)
-    monkeypatch.setattr(C.Assessor, "assess", lambda self, *a, **k: C.Assessment(0.0, False, "weak", {}))
+    _script_failing_passes(monkeypatch, first_degrees=100.0)
     ref_pts, _ = api.prepare_cloud(ref, "ref", tiny_model.cfg)
     src_pts, _ = api.prepare_cloud(src, "src", tiny_model.cfg)
     best_ranked = next(R for R in api._ranked_yaw_turns(ref_pts, src_pts, tiny_model.cfg, {})

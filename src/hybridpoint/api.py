@@ -484,22 +484,27 @@ def _plane_hypotheses(ref_pts: np.ndarray, src_pts: np.ndarray, cfg: Config, tim
     """:func:`.registration.manhattan.plane_hypotheses` at the model's grid (None: no plane frames)."""
     from .registration import manhattan
 
-    t0 = time.perf_counter()
-    v = cfg.pyramid.init_voxel_size
-    planes = manhattan.plane_hypotheses(ref_pts, src_pts, manhattan.NORMAL_GRID * v, manhattan.CELL * v)
-    timings["plane_hypotheses"] = time.perf_counter() - t0
-    return planes
+    return _at_model_grid(manhattan.plane_hypotheses, "plane_hypotheses", ref_pts, src_pts, cfg, timings)
 
 
 def _ranked_yaw_turns(ref_pts: np.ndarray, src_pts: np.ndarray, cfg: Config, timings: dict) -> list[np.ndarray]:
     """:func:`.registration.manhattan.ranked_yaw_turns` at the model's grid."""
     from .registration import manhattan
 
+    return _at_model_grid(manhattan.ranked_yaw_turns, "yaw_hypotheses", ref_pts, src_pts, cfg, timings)
+
+
+def _at_model_grid(hypotheses: Any, key: str, ref_pts: np.ndarray, src_pts: np.ndarray, cfg: Config,
+                   timings: dict) -> Any:
+    """``hypotheses(ref, src, grid, cell)`` with the normals' grid and overlap cell in model input voxels
+    (``manhattan.NORMAL_GRID`` / ``CELL``), timed as ``timings[key]``."""
+    from .registration import manhattan
+
     t0 = time.perf_counter()
     v = cfg.pyramid.init_voxel_size
-    turns = manhattan.ranked_yaw_turns(ref_pts, src_pts, manhattan.NORMAL_GRID * v, manhattan.CELL * v)
-    timings["yaw_hypotheses"] = time.perf_counter() - t0
-    return turns
+    out = hypotheses(ref_pts, src_pts, manhattan.NORMAL_GRID * v, manhattan.CELL * v)
+    timings[key] = time.perf_counter() - t0
+    return out
 
 
 def _against_rivals(best: "_Estimate", verdict, best_raw: float, candidates: list, acceptance_radius: float):
