@@ -494,3 +494,32 @@ def test_a_first_pass_that_did_not_succeed_waits_behind_the_best_ranked_seed(tin
     assert [e["role"] for e in log[:3]] == ["first", "seed", "follow-up"]
     np.testing.assert_allclose(log[1]["rotation"], best_ranked, atol=1e-9)
     assert abs(log[2]["angle"] - 100.0) < 1e-6  # the first pass's estimate
+
+
+def test_search_passes_run_the_backbone_on_the_source_rows_only(tiny_model, monkeypatch):
+    """The first pass runs the whole [ref, src] batch (and records the reference's share); every later pass of a
+    search runs the source's rows only. The paper's single pass never touches the cache."""
+    import hybridpoint.api as api
+    from hybridpoint.model.backbone import KPConvFPN
+    from hybridpoint.registration import rotation_search as rs
+
+    rows: list[int] = []
+    real = KPConvFPN._encode_decode
+
+    def spy(self, feats, *args):
+        rows.append(len(feats))
+        return real(self, feats, *args)
+
+    monkeypatch.setattr(KPConvFPN, "_encode_decode", spy)
+    monkeypatch.setattr(rs, "MAX_PASSES", 3)
+    monkeypatch.setattr(rs, "PLANE_MAX_PASSES", 3)
+    src, ref, _ = room_pair(0)
+    n_ref = len(api.prepare_cloud(ref, "ref", tiny_model.cfg)[0])
+    n_src = len(api.prepare_cloud(src, "src", tiny_model.cfg)[0])
+    result = hybridpoint.register(src, ref, tiny_model, rotation_search="on", refine=None)
+    assert result.num_hypotheses == 3
+    assert rows == [n_ref + n_src, n_src, n_src]
+    rows.clear()
+    monkeypatch.setattr(KPConvFPN, "forward_with_reference", None)  # would raise if called
+    hybridpoint.register(src, ref, tiny_model, rotation_search=False, refine=None)
+    assert rows == [n_ref + n_src]

@@ -22,6 +22,7 @@ from .config import Config
 from .data.grid import grid_subsample
 from .data.io import as_points
 from .errors import ConfigError, HybridPointError, PointCloudError
+from .model.backbone import ReferenceCache
 from .model.checkpoint import load_checkpoint
 from .model.hybridpoint import HybridPoint
 from .geometry import apply_transform, inverse_transform
@@ -420,7 +421,10 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
     batch = pyramid.to_torch(dev)
     timings["preprocess"] = time.perf_counter() - start
 
-    run = lambda b: _estimate(model, b, timings, num_correspondences, estimator, ransac_iterations, seed)  # noqa
+    # A search turns only the source: its passes reuse the reference's backbone share of the first pass.
+    reference = ReferenceCache() if mode != "off" else None
+    run = lambda b: _estimate(model, b, timings, num_correspondences, estimator, ransac_iterations, seed,  # noqa
+                              reference)
     best = run(batch)
     assessor = Assessor(ref_pts, src_pts, 2.0 * cfg.pyramid.init_voxel_size, cfg.fine.acceptance_radius,
                         cfg.pyramid.voxel_size(cfg.pyramid.num_stages - 1))
@@ -550,10 +554,10 @@ class _Estimate:
 
 
 def _estimate(model: HybridPoint, batch: dict, timings: dict, num_correspondences: int | None, estimator: str,
-              ransac_iterations: int, seed: int | None) -> _Estimate:
+              ransac_iterations: int, seed: int | None, reference: ReferenceCache | None = None) -> _Estimate:
     cfg = model.cfg
     with torch.inference_mode():
-        out = model(batch, timings=timings)[0]
+        out = model(batch, timings=timings, reference=reference)[0]
     # The point-to-node partition feeds the node matching: report it there.
     timings["coarse_matching"] = timings.get("coarse_matching", 0.0) + timings.pop("patches", 0.0)
     np_ = lambda x: x.detach().cpu().numpy().astype(np.float64)  # noqa: E731

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from hybridpoint.model.kpconv import KPConv, GroupNorm
+from hybridpoint.model.kpconv import GroupNorm, KPConv, NormSplit, norm_split
 
 
 @pytest.mark.parametrize("offset", [0.0, 50.0])
@@ -85,3 +85,44 @@ def test_fresh_kernels_are_rotated_jittered_copies_at_the_radius():
     kp = random_kernel_points(15, 0.1, np.random.default_rng(3)).astype(np.float64)
     radii = np.linalg.norm(kp, axis=1)
     assert radii[0] < 0.005 and np.allclose(radii[1:], 0.066, atol=0.006)
+
+
+def _random_norm(groups: int = 8, channels: int = 64) -> GroupNorm:
+    norm = GroupNorm(groups, channels)
+    with torch.no_grad():
+        norm.norm.weight.normal_()
+        norm.norm.bias.normal_()
+    return norm
+
+
+def test_recording_the_reference_share_leaves_the_output_bitwise_the_same():
+    torch.manual_seed(1)
+    x = torch.randn(3000, 64) * 3.0 + 2.0
+    norm = _random_norm()
+    split = NormSplit({3000: 1200})
+    with torch.no_grad():
+        plain = norm(x)
+        with norm_split(split):
+            recorded = norm(x)
+    assert torch.equal(plain, recorded)
+    count, mean, m2 = split.moments[0]
+    ref = x[:1200].double().view(1200, 8, 8)
+    assert count == 1200 * 8
+    torch.testing.assert_close(mean, ref.mean((0, 2)), rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(m2, ref.var((0, 2), unbiased=False) * count, rtol=1e-5, atol=1e-3)
+
+
+@pytest.mark.parametrize("shift", [0.0, 5.0])
+def test_the_source_alone_is_normalised_by_the_statistics_of_the_whole_batch(shift):
+    """Replaying: the source's rows (here shifted away from the reference's) come out as they would in the batch
+    [reference, source], to float32 round-off."""
+    torch.manual_seed(2)
+    ref, src = torch.randn(2000, 64), torch.randn(1500, 64) * 2.0 + shift
+    norm = _random_norm()
+    split = NormSplit({3500: 2000})
+    with torch.no_grad():
+        with norm_split(split):
+            whole = norm(torch.cat([ref, src]))
+        with norm_split(NormSplit(split.ref_rows, split.moments, replaying=True)):
+            alone = norm(src)
+    torch.testing.assert_close(alone, whole[2000:], rtol=1e-5, atol=1e-5)

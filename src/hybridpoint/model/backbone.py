@@ -2,12 +2,31 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass, replace
+
 import numpy as np
 import torch
 import torch.nn as nn
 
 from ..config import BackboneConfig, PyramidConfig
-from .kpconv import ConvBlock, KPConv, LastUnaryBlock, ResidualBlock, UnaryBlock, nearest_upsample
+from .kpconv import (ConvBlock, KPConv, LastUnaryBlock, NormSplit, ResidualBlock, UnaryBlock, nearest_upsample,
+                     norm_split)
+
+
+@dataclass
+class ReferenceCache:
+    """What a pass over one [ref, src] pair leaves to later passes that move only the source (a rotation
+    search): the reference's rows of every output level and its share of every GroupNorm's statistics.
+
+    Empty, it makes the next backbone pass record (the outputs are bitwise those without it); filled, the next
+    passes run the source's rows only, normalised as if the recorded reference rows were in the batch, and put
+    the recorded reference features in front. The reference's features then stay those of the first pass: a
+    full pass over [ref, turned src] would shift them (GroupNorm pools both clouds; 8-34 % in relative norm on
+    synthetic rooms), so search passes differ from full ones, but were right as often on synthetic rooms (14 and
+    15 of 153 passes, every seed within 45° of the truth right both ways) at ~25 % less time a pass."""
+
+    features: list[torch.Tensor] | None = None  # per output level, the reference's rows
+    split: NormSplit | None = None
 
 
 class KPConvFPN(nn.Module):
@@ -53,6 +72,33 @@ class KPConvFPN(nn.Module):
         Returns:
             features per level 1..S-1: ``[(N_1, output_dim), (N_2, ...), ..., (N_{S-1}, init_dim * 2**S)]``.
         """
+        return self._encode_decode(feats, points, neighbors, subsampling, upsampling)
+
+    def forward_with_reference(self, feats: torch.Tensor, points: list[torch.Tensor],
+                               neighbors: list[torch.Tensor], subsampling: list[torch.Tensor],
+                               upsampling: list[torch.Tensor], ref_lengths: list[int],
+                               reference: ReferenceCache) -> list[torch.Tensor]:
+        """:meth:`forward` on one stacked [ref, src] pair (``ref_lengths``: the reference's rows per level),
+        recording into an empty ``reference`` or running only the source's rows against a filled one."""
+        if reference.features is None:
+            split = NormSplit({len(p): n for p, n in zip(points, ref_lengths)})
+            with norm_split(split):
+                outputs = self._encode_decode(feats, points, neighbors, subsampling, upsampling)
+            reference.features = [out[:n] for out, n in zip(outputs, ref_lengths[1:])]
+            reference.split = split
+            return outputs
+        n = ref_lengths
+        # Source rows only; indices into level i (neighbours, the pad row included) shift by the n[i] rows dropped.
+        src_points = [p[k:] for p, k in zip(points, n)]
+        src_neighbors = [nb[k:] - k for nb, k in zip(neighbors, n)]
+        src_down = [d[n[i + 1]:] - n[i] for i, d in enumerate(subsampling)]
+        src_up = [u[n[i]:] - n[i + 1] for i, u in enumerate(upsampling)]
+        with norm_split(replace(reference.split, replaying=True, position=0)):
+            src_out = self._encode_decode(feats[n[0]:], src_points, src_neighbors, src_down, src_up)
+        return [torch.cat([ref, src], 0) for ref, src in zip(reference.features, src_out)]
+
+    def _encode_decode(self, feats: torch.Tensor, points: list[torch.Tensor], neighbors: list[torch.Tensor],
+                       subsampling: list[torch.Tensor], upsampling: list[torch.Tensor]) -> list[torch.Tensor]:
         x = self.encoder1_1(feats, points[0], points[0], neighbors[0])
         x = self.encoder1_2(x, points[0], points[0], neighbors[0])
         encoded = [x]

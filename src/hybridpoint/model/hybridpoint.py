@@ -17,7 +17,7 @@ import torch.nn.functional as F
 
 from ..config import Config
 from ..registration.lgr import local_to_global_registration
-from .backbone import KPConvFPN
+from .backbone import KPConvFPN, ReferenceCache
 from .matching import NodeMatches, dual_classes_matching
 from .patches import gather_patch_points, get_node_correspondences, point_to_node_partition
 from .sinkhorn import LearnableLogOptimalTransport
@@ -41,7 +41,8 @@ class HybridPoint(nn.Module):
             self.fine_heads = nn.ModuleDict({"salient": nn.Linear(d, d), "nonsalient": nn.Linear(d, d)})
 
     def forward(self, batch: dict, transforms: list[torch.Tensor] | None = None,
-                timings: dict | None = None, rng: np.random.Generator | None = None) -> list[PairOutput]:
+                timings: dict | None = None, rng: np.random.Generator | None = None,
+                reference: ReferenceCache | None = None) -> list[PairOutput]:
         """
         Args:
             batch: the pyramid as tensors (``Pyramid.to_torch``): ``points``, ``lengths``, ``neighbors``,
@@ -51,6 +52,8 @@ class HybridPoint(nn.Module):
                 only used to report the ground-truth node pairs.
             timings: if given, receives seconds per stage.
             rng: numpy generator for the training-time sampling of GT node pairs.
+            reference: one pair only: an empty cache records the reference's backbone share, a filled one (from a
+                pass over the same reference) runs the backbone on the source's rows only (rotation search).
         Returns:
             one :class:`~hybridpoint.model.stages.PairOutput` per pair (``to_reference_dict()`` for the
             reference's key names).
@@ -58,8 +61,13 @@ class HybridPoint(nn.Module):
         timer = _Timer(timings)
         points, lengths = batch["points"], batch["lengths"]
         with timer("backbone"):
-            feats_list = self.backbone(batch["features"], points, batch["neighbors"], batch["subsampling"],
-                                       batch["upsampling"])
+            inputs = (batch["features"], points, batch["neighbors"], batch["subsampling"], batch["upsampling"])
+            if reference is None:
+                feats_list = self.backbone(*inputs)
+            else:
+                if lengths[0].shape[0] != 2:
+                    raise ValueError("a ReferenceCache serves one [ref, src] pair")
+                feats_list = self.backbone.forward_with_reference(*inputs, [int(n[0]) for n in lengths], reference)
         feats_c, feats_f = feats_list[-1], feats_list[0]
         num_pairs = lengths[0].shape[0] // 2
         outputs = []

@@ -8,6 +8,10 @@ indices padded with the number of support rows.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
+from contextlib import contextmanager
+from contextvars import ContextVar
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -202,6 +206,61 @@ def _leaky_relu(x: torch.Tensor) -> torch.Tensor:
     return nn.functional.leaky_relu_(x, 0.1)
 
 
+@dataclass
+class NormSplit:
+    """The reference cloud's share of every GroupNorm's statistics, so that the source alone can be run again
+    (a rotation search turns only the source) and normalised as if the reference were still in the batch.
+
+    Recording (``moments`` empty): each GroupNorm, in call order, appends the per-group (count, mean, M2) of its
+    first ``ref_rows[N]`` rows (N: the rows it sees; the reference's rows at that pyramid level), and normalises as
+    usual. Replaying: each GroupNorm sees the source's rows only and combines them with the next recorded moments
+    (Chan et al.'s pairwise update, in float64)."""
+
+    ref_rows: dict[int, int]
+    moments: list[tuple[float, torch.Tensor, torch.Tensor]] = field(default_factory=list)
+    replaying: bool = False
+    position: int = 0
+
+
+_NORM_SPLIT: ContextVar[NormSplit | None] = ContextVar("hybridpoint_norm_split", default=None)
+
+
+@contextmanager
+def norm_split(split: NormSplit | None) -> Iterator[None]:
+    """GroupNorms inside record into / replay from ``split`` (None: the plain batch statistics)."""
+    token = _NORM_SPLIT.set(split)
+    try:
+        yield
+    finally:
+        _NORM_SPLIT.reset(token)
+
+
+def _group_moments(x: torch.Tensor, groups: int) -> tuple[float, torch.Tensor, torch.Tensor]:
+    """(count, mean (G,), sum of squared deviations (G,)) of (N, C) rows per channel group: summed in float32
+    as the batch statistics are, returned in float64 for combining."""
+    n, c = x.shape
+    width = c // groups
+    mean = x.sum(0).view(groups, width).sum(1) / (n * width)
+    m2 = (x - mean.repeat_interleave(width)).square_().sum(0).view(groups, width).sum(1)
+    return float(n * width), _wide(mean), _wide(m2)
+
+
+def _reference_moments(x: torch.Tensor, squares: torch.Tensor, mean: torch.Tensor, rows: int,
+                       groups: int) -> tuple[float, torch.Tensor, torch.Tensor]:
+    """:func:`_group_moments` of the first ``rows`` rows of x, from the squared deviations from the batch
+    ``mean`` (G,) already computed (shifting M2 to the rows' own mean): two column sums, no new temporaries."""
+    width = x.shape[1] // groups
+    count = rows * width
+    own_mean = _wide(x[:rows].sum(0).view(groups, width).sum(1)) / count
+    about_batch = _wide(squares[:rows].sum(0).view(groups, width).sum(1))
+    return float(count), own_mean, about_batch - count * (own_mean - _wide(mean)).square()
+
+
+def _wide(t: torch.Tensor) -> torch.Tensor:
+    """float64 for combining statistics (float32 on MPS, which has no float64)."""
+    return t.to(torch.float32 if t.device.type == "mps" else torch.float64)
+
+
 class GroupNorm(nn.Module):
     """GroupNorm over the points of the stacked batch (ref and src together, as the reference)."""
 
@@ -217,13 +276,33 @@ class GroupNorm(nn.Module):
         the centred squares) with torch's pairwise sums keep float32 round-off at the native kernel's level."""
         n, c = x.shape
         groups, width = self.norm.num_groups, c // self.norm.num_groups
+        split = _NORM_SPLIT.get()
+        if split is not None and split.replaying:
+            return self._with_reference(x, split)
         mean = x.sum(0).view(groups, width).sum(1) / (n * width)  # (G,) over all N points of the batch
         centred = x - mean.repeat_interleave(width)
         squares = centred * centred if torch.is_grad_enabled() else centred.square_()
         var = squares.sum(0).view(groups, width).sum(1) / (n * width)  # (G,)
+        if split is not None:
+            split.moments.append(_reference_moments(x, squares, mean, split.ref_rows[n], groups))
+        return self._normalise(x, mean, var)
+
+    def _normalise(self, x: torch.Tensor, mean: torch.Tensor, var: torch.Tensor) -> torch.Tensor:
+        width = x.shape[1] // self.norm.num_groups
         scale = (var + self.norm.eps).rsqrt().repeat_interleave(width) * self.norm.weight  # (C,)
         shift = self.norm.bias - mean.repeat_interleave(width) * scale
         return torch.addcmul(shift, x, scale)
+
+    def _with_reference(self, x: torch.Tensor, split: NormSplit) -> torch.Tensor:
+        """The source's rows normalised by the statistics of [recorded reference rows, x]."""
+        n_ref, mean_ref, m2_ref = split.moments[split.position]
+        split.position += 1
+        n_src, mean_src, m2_src = _group_moments(x, self.norm.num_groups)
+        n = n_ref + n_src
+        delta = mean_src - mean_ref
+        mean = mean_ref + delta * (n_src / n)
+        var = (m2_ref + m2_src + delta.square() * (n_ref * n_src / n)) / n
+        return self._normalise(x, mean.to(x.dtype), var.to(x.dtype))
 
 
 class UnaryBlock(nn.Module):

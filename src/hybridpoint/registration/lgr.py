@@ -15,6 +15,9 @@ from ..config import FineMatchingConfig
 from ..geometry import apply_transform
 from .procrustes import weighted_procrustes
 
+_CACHE_FLOATS = 1 << 19  # a block of this many floats (2 MB) stays in a core's L2 cache
+_LOG_TINY = -87.0  # exp(-87) = 1.6e-38 > float32's smallest normal (1.2e-38)
+
 
 @dataclass
 class LGRResult:
@@ -51,6 +54,21 @@ def _inlier_scores(ref: torch.Tensor, src: torch.Tensor, scores: torch.Tensor, t
     return scores * (residuals < radius).to(scores.dtype)
 
 
+def _residuals(ref: torch.Tensor, src: torch.Tensor, transforms: torch.Tensor) -> torch.Tensor:
+    """|ref - T src| of the (V, 3) correspondences under each of the (h, 4, 4) transforms: (h, V)."""
+    return torch.linalg.norm(ref - apply_transform(src.unsqueeze(0), transforms), dim=2)
+
+
+def _inlier_counts(ref: torch.Tensor, src: torch.Tensor, transforms: torch.Tensor, radius: float) -> torch.Tensor:
+    """How many of the (V, 3) correspondences each of the (H, 4, 4) transforms maps within ``radius``: (H,).
+
+    In blocks of hypotheses whose (h, V, 3) residuals stay in the cache: the same residuals as all H at once,
+    without (H, V, 3) temporaries of tens of MB."""
+    block = max(1, _CACHE_FLOATS // max(1, 3 * len(ref)))
+    return torch.cat([(_residuals(ref, src, transforms[i:i + block]) < radius).sum(1)
+                      for i in range(0, len(transforms), block)])
+
+
 def local_to_global_registration(ref_knn_points: torch.Tensor, src_knn_points: torch.Tensor,
                                  ref_knn_masks: torch.Tensor, src_knn_masks: torch.Tensor,
                                  score_mat: torch.Tensor, node_scores: torch.Tensor | None,
@@ -65,7 +83,9 @@ def local_to_global_registration(ref_knn_points: torch.Tensor, src_knn_points: t
         all dense correspondences (``nonzero`` row-major order) with their probability, and the transform.
     """
     # Non-finite probabilities only come from a broken model (e.g. exploding random weights): drop them.
-    score_mat = torch.exp(score_mat).nan_to_num(nan=0.0, posinf=0.0)  # (P, K(+1), K(+1)) probabilities
+    # Log-probabilities below float32's smallest normal (masked entries are ~-1e12) are raised to it first: exp's
+    # subnormal path is ~10x slower, and a probability of 1.6e-38 instead of 0 passes no confidence threshold.
+    score_mat = torch.exp(score_mat.clamp(min=_LOG_TINY)).nan_to_num(nan=0.0, posinf=0.0)  # (P, K(+1), K(+1))
     corr_mat = correspondence_matrix(score_mat, ref_knn_masks, src_knn_masks, cfg.topk, cfg.confidence_threshold,
                                      cfg.mutual)
     if cfg.use_dustbin:
@@ -107,11 +127,10 @@ def local_to_global_registration(ref_knn_points: torch.Tensor, src_knn_points: t
         batch_src = src_corr[gather] * valid.unsqueeze(-1)
         batch_w = scores[gather] * valid  # (H, max_corr)
         local = weighted_procrustes(batch_src, batch_ref, batch_w)  # (H, 4, 4)
-        # (H, V): every hypothesis against every verification correspondence
-        residuals = torch.linalg.norm(ver_ref.unsqueeze(0) - apply_transform(ver_src.unsqueeze(0), local), dim=2)
-        inlier_counts = (residuals < cfg.acceptance_radius).sum(1)  # (H,)
+        inlier_counts = _inlier_counts(ver_ref, ver_src, local, cfg.acceptance_radius)  # (H,)
         best = int(inlier_counts.argmax())
-        cur_scores = ver_scores * (residuals[best] < cfg.acceptance_radius).to(ver_scores.dtype)
+        cur_scores = ver_scores * (_residuals(ver_ref, ver_src, local[best:best + 1])[0] < cfg.acceptance_radius).to(
+            ver_scores.dtype)
         debug.update(local_transforms=local, local_inlier_counts=inlier_counts, best_index=best)
     else:
         transform = weighted_procrustes(ver_src, ver_ref, ver_scores)

@@ -1,0 +1,71 @@
+"""The backbone's reference cache: a rotation search's later passes run the source's rows only."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from hybridpoint.data.pyramid import build_pyramid
+from hybridpoint.model.backbone import ReferenceCache
+from hybridpoint.model.checkpoint import create_model
+from hybridpoint.registration.rotation_search import rotate_source
+from tests.helpers import room_pair, tiny_config
+
+
+@pytest.fixture(scope="module")
+def model_and_batch():
+    cfg = tiny_config()
+    model = create_model(cfg, seed=0).eval()
+    src, ref, _ = room_pair(0)
+    batch = build_pyramid([ref.astype(np.float32), src.astype(np.float32)], cfg, full_upsampling=False).to_torch()
+    return model, batch
+
+
+def _backbone(model, batch, reference=None):
+    inputs = (batch["features"], batch["points"], batch["neighbors"], batch["subsampling"], batch["upsampling"])
+    with torch.no_grad():
+        if reference is None:
+            return model.backbone(*inputs)
+        return model.backbone.forward_with_reference(*inputs, [int(n[0]) for n in batch["lengths"]], reference)
+
+
+def test_the_recording_pass_is_the_plain_pass(model_and_batch):
+    model, batch = model_and_batch
+    cache = ReferenceCache()
+    recorded = _backbone(model, batch, cache)
+    for ours, plain, n in zip(recorded, _backbone(model, batch), [int(n[0]) for n in batch["lengths"][1:]]):
+        assert torch.equal(ours, plain)
+    assert [len(f) for f in cache.features] == [int(n[0]) for n in batch["lengths"][1:]]
+
+
+def test_replaying_the_same_source_reproduces_the_whole_batch(model_and_batch):
+    """The source's rows alone, normalised with the recorded reference share, give the batch's features."""
+    model, batch = model_and_batch
+    cache = ReferenceCache()
+    plain = _backbone(model, batch, cache)
+    replayed = _backbone(model, batch, cache)
+    for ours, whole in zip(replayed, plain):
+        torch.testing.assert_close(ours, whole, rtol=1e-4, atol=1e-4)
+
+
+def test_a_turned_source_keeps_the_recorded_reference_rows(model_and_batch):
+    model, batch = model_and_batch
+    cache = ReferenceCache()
+    first = _backbone(model, batch, cache)
+    R = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    turned = rotate_source(batch, R, np.zeros(3))
+    again = _backbone(model, turned, cache)
+    full = _backbone(model, turned)
+    for level, (a, f, n) in enumerate(zip(again, first, [int(n[0]) for n in batch["lengths"][1:]])):
+        assert torch.equal(a[:n], f[:n])  # the reference's rows: the first pass's
+        assert a.shape == full[level].shape and torch.isfinite(a).all()
+
+
+def test_a_cache_serves_one_pair(model_and_batch):
+    model, _ = model_and_batch
+    cfg = model.cfg
+    clouds = [c.astype(np.float32) for pair in (room_pair(0), room_pair(1)) for c in pair[1::-1]]
+    batch = build_pyramid(clouds, cfg).to_torch()
+    with torch.no_grad(), pytest.raises(ValueError, match="one"):
+        model(batch, reference=ReferenceCache())
