@@ -69,3 +69,34 @@ def test_a_cache_serves_one_pair(model_and_batch):
     batch = build_pyramid(clouds, cfg).to_torch()
     with torch.no_grad(), pytest.raises(ValueError, match="one"):
         model(batch, reference=ReferenceCache())
+
+
+def test_the_cache_keeps_what_a_rigid_move_of_the_source_leaves_unchanged(model_and_batch, monkeypatch):
+    """Later passes reuse the first pass's partition and geometric embeddings (embedded once), with the turned
+    source's own patch coordinates; a rigid move changes the embeddings only by round-off."""
+    model, batch = model_and_batch
+    calls = []
+    real_embed = type(model.transformer).embed
+
+    def counting(self, *args):
+        calls.append(1)
+        return real_embed(self, *args)
+
+    monkeypatch.setattr(type(model.transformer), "embed", counting)
+    cache = ReferenceCache()
+    R = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])
+    turned = rotate_source(batch, R, np.array([0.3, -0.2, 0.1]))
+    with torch.no_grad():
+        model(batch, reference=cache)
+        out = model(turned, reference=cache)[0]
+        fresh = model(turned)[0]
+    assert len(calls) == 2  # the recording pass and the plain one; not the cached pass
+    assert torch.equal(out.patches.src_knn_indices, cache.patches.src_knn_indices)
+    src_f = torch.cat([out.nodes.src_points_f, out.nodes.src_points_f.new_zeros((1, 3))])
+    torch.testing.assert_close(out.patches.src_knn_points, src_f[out.patches.src_knn_indices])  # turned coordinates
+    ref_embed, src_embed = model.transformer.embed(fresh.nodes.ref_points_c[None], fresh.nodes.src_points_c[None])
+    torch.testing.assert_close(cache.embeddings[0], ref_embed)
+    # The source's: equal to round-off but for the few entries whose k nearest anchors are a near-tie (a rigid
+    # move can swap two equidistant anchors; either choice is the reference's computation).
+    close = torch.isclose(cache.embeddings[1], src_embed, rtol=1e-4, atol=1e-4)
+    assert close.float().mean() > 0.999

@@ -11,6 +11,7 @@ import torch.nn as nn
 from ..config import BackboneConfig, PyramidConfig
 from .kpconv import (ConvBlock, KPConv, LastUnaryBlock, NormSplit, ResidualBlock, UnaryBlock, nearest_upsample,
                      norm_split)
+from .stages import Patches
 
 
 @dataclass
@@ -27,6 +28,10 @@ class ReferenceCache:
 
     features: list[torch.Tensor] | None = None  # per output level, the reference's rows
     split: NormSplit | None = None
+    # What a rigid move of the source leaves unchanged, from the first pass (HybridPoint.match_pair): the
+    # point-to-node partition and both clouds' geometric structure embeddings.
+    patches: Patches | None = None
+    embeddings: tuple[torch.Tensor, torch.Tensor] | None = None
 
 
 class KPConvFPN(nn.Module):

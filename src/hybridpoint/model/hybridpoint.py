@@ -90,23 +90,25 @@ class HybridPoint(nn.Module):
                                 src_feats_f=feats_f[offsets_f[s]:offsets_f[s + 1]])
             backbone_c = (feats_c[offsets_c[r]:offsets_c[r + 1]], feats_c[offsets_c[s]:offsets_c[s + 1]])
             transform = transforms[p] if transforms is not None else None
-            outputs.append(self.match_pair(nodes, features, backbone_c, transform, timer, rng))
+            outputs.append(self.match_pair(nodes, features, backbone_c, transform, timer, rng, reference))
         return outputs
 
     def match_pair(self, nodes: Nodes, features: Features, backbone_c: tuple[torch.Tensor, torch.Tensor],
-                   transform: torch.Tensor | None, timer: "_Timer", rng: np.random.Generator | None = None
-                   ) -> PairOutput:
+                   transform: torch.Tensor | None, timer: "_Timer", rng: np.random.Generator | None = None,
+                   reference: ReferenceCache | None = None) -> PairOutput:
         """Everything after the backbone, for one pair: §5 partition, §3 transformer, §4 node matching, §5 point
-        matching, §6 registration (``backbone_c``: the nodes' backbone features, (N, C_c) and (M, C_c))."""
+        matching, §6 registration (``backbone_c``: the nodes' backbone features, (N, C_c) and (M, C_c)).
+        ``reference``: the pair's cache (:meth:`forward`), which also keeps what a rigid move of the source leaves
+        unchanged: the partition and both clouds' geometric embeddings."""
         out = PairOutput(nodes=nodes, features=features)
         with timer("patches"):
-            out.patches = self.partition(nodes)
+            out.patches = self.partition(nodes, reference)
         if transform is not None:
             with timer("gt_node_correspondences"):
                 out.node_corr.gt_indices, out.node_corr.gt_overlaps = self.ground_truth_node_pairs(
                     nodes, out.patches, transform)
         with timer("transformer"):
-            self.encode_nodes(nodes, features, *backbone_c)
+            self.encode_nodes(nodes, features, *backbone_c, reference)
         with timer("coarse_matching"), torch.no_grad():
             matches = self.match_nodes(nodes, out.patches, features)
         corr = out.node_corr
@@ -132,14 +134,24 @@ class HybridPoint(nn.Module):
             out.failed = "no dense correspondence"
         return out
 
-    def partition(self, nodes: Nodes) -> Patches:
-        """§5: each fine point to its nearest node; each node's K nearest points, with their coordinates."""
-        k = self.cfg.fine.num_points_in_patch
+    def partition(self, nodes: Nodes, reference: ReferenceCache | None = None) -> Patches:
+        """§5: each fine point to its nearest node; each node's K nearest points, with their coordinates. With a
+        filled ``reference`` cache, the indices of its first pass (distances within a cloud do not change when the
+        source moves rigidly) and the source's coordinates of now."""
         ref_f, src_f = nodes.ref_points_f, nodes.src_points_f
+        if reference is not None and reference.patches is not None:
+            first = reference.patches
+            return Patches(first.ref_node_masks, first.src_node_masks, first.ref_knn_indices, first.src_knn_indices,
+                           first.ref_knn_masks, first.src_knn_masks, first.ref_knn_points,
+                           gather_patch_points(src_f, first.src_knn_indices))
+        k = self.cfg.fine.num_points_in_patch
         _, ref_node_masks, ref_knn_idx, ref_knn_masks = point_to_node_partition(ref_f, nodes.ref_points_c, k)
         _, src_node_masks, src_knn_idx, src_knn_masks = point_to_node_partition(src_f, nodes.src_points_c, k)
-        return Patches(ref_node_masks, src_node_masks, ref_knn_idx, src_knn_idx, ref_knn_masks, src_knn_masks,
-                       gather_patch_points(ref_f, ref_knn_idx), gather_patch_points(src_f, src_knn_idx))
+        patches = Patches(ref_node_masks, src_node_masks, ref_knn_idx, src_knn_idx, ref_knn_masks, src_knn_masks,
+                          gather_patch_points(ref_f, ref_knn_idx), gather_patch_points(src_f, src_knn_idx))
+        if reference is not None:
+            reference.patches = patches
+        return patches
 
     def ground_truth_node_pairs(self, nodes: Nodes, patches: Patches, transform: torch.Tensor
                                 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -150,10 +162,18 @@ class HybridPoint(nn.Module):
             src_masks=patches.src_node_masks, ref_knn_masks=patches.ref_knn_masks, src_knn_masks=patches.src_knn_masks)
 
     def encode_nodes(self, nodes: Nodes, features: Features, ref_backbone: torch.Tensor,
-                     src_backbone: torch.Tensor) -> Features:
-        """§3: the geometric transformer on the nodes; fills ``features`` (raw and L2-normalised node features)."""
-        ref_t, src_t = self.transformer(nodes.ref_points_c.unsqueeze(0), nodes.src_points_c.unsqueeze(0),
-                                        ref_backbone.unsqueeze(0), src_backbone.unsqueeze(0))
+                     src_backbone: torch.Tensor, reference: ReferenceCache | None = None) -> Features:
+        """§3: the geometric transformer on the nodes; fills ``features`` (raw and L2-normalised node features).
+        The geometric structure embeddings (distances and angles within each cloud) are those of ``reference``'s
+        first pass when it has them."""
+        ref_c, src_c = nodes.ref_points_c.unsqueeze(0), nodes.src_points_c.unsqueeze(0)
+        embeddings = None
+        if reference is not None:
+            if reference.embeddings is None:
+                reference.embeddings = self.transformer.embed(ref_c, src_c)
+            embeddings = reference.embeddings
+        ref_t, src_t = self.transformer(ref_c, src_c, ref_backbone.unsqueeze(0), src_backbone.unsqueeze(0),
+                                        embeddings=embeddings)
         features.ref_feats_t, features.src_feats_t = ref_t[0], src_t[0]
         features.ref_feats_c = F.normalize(ref_t[0], p=2, dim=1)
         features.src_feats_c = F.normalize(src_t[0], p=2, dim=1)

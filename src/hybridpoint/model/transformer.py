@@ -266,17 +266,24 @@ class GeometricTransformer(nn.Module):
         self.transformer = ConditionalTransformer(cfg.blocks, cfg.hidden_dim, cfg.num_heads)
         self.out_proj = nn.Linear(cfg.hidden_dim, cfg.output_dim)
 
+    def embed(self, ref_points: torch.Tensor, src_points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Each cloud's geometric structure embedding: (B, N, 3), (B, M, 3) -> (B, N, N, D), (B, M, M, D).
+        Distances and angles within a cloud: a rigid move of the cloud leaves them unchanged."""
+        return self.embedding(ref_points), self.embedding(src_points)
+
     def forward(self, ref_points: torch.Tensor, src_points: torch.Tensor, ref_feats: torch.Tensor,
-                src_feats: torch.Tensor, ref_masks=None, src_masks=None, trace: list | None = None):
+                src_feats: torch.Tensor, ref_masks=None, src_masks=None, trace: list | None = None,
+                embeddings: tuple[torch.Tensor, torch.Tensor] | None = None):
         """
         Args:
             ref_points / src_points: (B, N, 3) / (B, M, 3) node coordinates.
             ref_feats / src_feats: (B, N, input_dim) / (B, M, input_dim).
             trace: optional list that receives the embeddings, in-projections and every layer's outputs.
+            embeddings: :meth:`embed` of these points (or of a rigid move of them), if already computed.
         Returns:
             (B, N, output_dim), (B, M, output_dim) — not normalised.
         """
-        ref_embed, src_embed = self.embedding(ref_points), self.embedding(src_points)
+        ref_embed, src_embed = embeddings if embeddings is not None else self.embed(ref_points, src_points)
         ref, src = self.in_proj(ref_feats), self.in_proj(src_feats)
         if trace is not None:
             trace.extend([(ref_embed, src_embed), (ref, src)])
