@@ -24,7 +24,7 @@ class ReferenceCache:
     the recorded reference features in front. The reference's features then stay those of the first pass: a
     full pass over [ref, turned src] would shift them (GroupNorm pools both clouds; 8-34 % in relative norm on
     synthetic rooms), so search passes differ from full ones, but were right as often on synthetic rooms (14 and
-    15 of 153 passes, every seed within 45° of the truth right both ways) at ~25 % less time a pass."""
+    15 of 153 passes, every seed within 45° of the truth right both ways)."""
 
     features: list[torch.Tensor] | None = None  # per output level, the reference's rows
     split: NormSplit | None = None

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import time
 from contextlib import contextmanager
+from dataclasses import replace
 
 import numpy as np
 import torch
@@ -140,10 +141,8 @@ class HybridPoint(nn.Module):
         source moves rigidly) and the source's coordinates of now."""
         ref_f, src_f = nodes.ref_points_f, nodes.src_points_f
         if reference is not None and reference.patches is not None:
-            first = reference.patches
-            return Patches(first.ref_node_masks, first.src_node_masks, first.ref_knn_indices, first.src_knn_indices,
-                           first.ref_knn_masks, first.src_knn_masks, first.ref_knn_points,
-                           gather_patch_points(src_f, first.src_knn_indices))
+            return replace(reference.patches,
+                           src_knn_points=gather_patch_points(src_f, reference.patches.src_knn_indices))
         k = self.cfg.fine.num_points_in_patch
         _, ref_node_masks, ref_knn_idx, ref_knn_masks = point_to_node_partition(ref_f, nodes.ref_points_c, k)
         _, src_node_masks, src_knn_idx, src_knn_masks = point_to_node_partition(src_f, nodes.src_points_c, k)

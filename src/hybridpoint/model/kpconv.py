@@ -235,20 +235,11 @@ def norm_split(split: NormSplit | None) -> Iterator[None]:
         _NORM_SPLIT.reset(token)
 
 
-def _group_moments(x: torch.Tensor, groups: int) -> tuple[float, torch.Tensor, torch.Tensor]:
-    """(count, mean (G,), sum of squared deviations (G,)) of (N, C) rows per channel group: summed in float32
-    as the batch statistics are, returned in float64 for combining."""
-    n, c = x.shape
-    width = c // groups
-    mean = x.sum(0).view(groups, width).sum(1) / (n * width)
-    m2 = (x - mean.repeat_interleave(width)).square_().sum(0).view(groups, width).sum(1)
-    return float(n * width), _wide(mean), _wide(m2)
-
-
 def _reference_moments(x: torch.Tensor, squares: torch.Tensor, mean: torch.Tensor, rows: int,
                        groups: int) -> tuple[float, torch.Tensor, torch.Tensor]:
-    """:func:`_group_moments` of the first ``rows`` rows of x, from the squared deviations from the batch
-    ``mean`` (G,) already computed (shifting M2 to the rows' own mean): two column sums, no new temporaries."""
+    """(count, mean (G,), sum of squared deviations (G,)) of the first ``rows`` rows of x per channel group, in
+    float64, from the squared deviations from the batch ``mean`` (G,) already computed (M2 shifted to the rows' own
+    mean): two column sums, no new temporaries."""
     width = x.shape[1] // groups
     count = rows * width
     own_mean = _wide(x[:rows].sum(0).view(groups, width).sum(1)) / count
@@ -276,33 +267,31 @@ class GroupNorm(nn.Module):
         the centred squares) with torch's pairwise sums keep float32 round-off at the native kernel's level."""
         n, c = x.shape
         groups, width = self.norm.num_groups, c // self.norm.num_groups
-        split = _NORM_SPLIT.get()
-        if split is not None and split.replaying:
-            return self._with_reference(x, split)
         mean = x.sum(0).view(groups, width).sum(1) / (n * width)  # (G,) over all N points of the batch
         centred = x - mean.repeat_interleave(width)
         squares = centred * centred if torch.is_grad_enabled() else centred.square_()
-        var = squares.sum(0).view(groups, width).sum(1) / (n * width)  # (G,)
-        if split is not None:
+        m2 = squares.sum(0).view(groups, width).sum(1)  # (G,)
+        var = m2 / (n * width)
+        split = _NORM_SPLIT.get()
+        if split is not None and split.replaying:  # x: the source's rows; the reference's are recorded
+            mean, var = _with_recorded(split, n * width, mean, m2)
+        elif split is not None:
             split.moments.append(_reference_moments(x, squares, mean, split.ref_rows[n], groups))
-        return self._normalise(x, mean, var)
-
-    def _normalise(self, x: torch.Tensor, mean: torch.Tensor, var: torch.Tensor) -> torch.Tensor:
-        width = x.shape[1] // self.norm.num_groups
         scale = (var + self.norm.eps).rsqrt().repeat_interleave(width) * self.norm.weight  # (C,)
         shift = self.norm.bias - mean.repeat_interleave(width) * scale
         return torch.addcmul(shift, x, scale)
 
-    def _with_reference(self, x: torch.Tensor, split: NormSplit) -> torch.Tensor:
-        """The source's rows normalised by the statistics of [recorded reference rows, x]."""
-        n_ref, mean_ref, m2_ref = split.moments[split.position]
-        split.position += 1
-        n_src, mean_src, m2_src = _group_moments(x, self.norm.num_groups)
-        n = n_ref + n_src
-        delta = mean_src - mean_ref
-        mean = mean_ref + delta * (n_src / n)
-        var = (m2_ref + m2_src + delta.square() * (n_ref * n_src / n)) / n
-        return self._normalise(x, mean.to(x.dtype), var.to(x.dtype))
+
+def _with_recorded(split: NormSplit, count: float, mean: torch.Tensor, m2: torch.Tensor
+                   ) -> tuple[torch.Tensor, torch.Tensor]:
+    """(mean, var) per group of [the next recorded reference rows, these ``count`` values] (Chan's update)."""
+    n_ref, mean_ref, m2_ref = split.moments[split.position]
+    split.position += 1
+    n = n_ref + count
+    delta = _wide(mean) - mean_ref
+    combined_mean = mean_ref + delta * (count / n)
+    var = (m2_ref + _wide(m2) + delta.square() * (n_ref * count / n)) / n
+    return combined_mean.to(mean.dtype), var.to(mean.dtype)
 
 
 class UnaryBlock(nn.Module):
