@@ -30,3 +30,16 @@ def test_tune_allocator_without_mallopt(monkeypatch):
     monkeypatch.setattr(runtime, "_tuned", None)
     monkeypatch.setattr(ctypes, "CDLL", lambda *a, **k: (_ for _ in ()).throw(OSError("no libc")))
     assert runtime.tune_allocator() is False
+
+
+@pytest.mark.parametrize("setting, tuned", [(None, True), ("1", True), ("0", False), ("off", False)])
+def test_register_tunes_the_allocator_unless_opted_out(monkeypatch, tiny_model, setting, tuned):
+    calls = []
+    monkeypatch.setattr(runtime, "tune_allocator", lambda: calls.append(1) or True)
+    if setting is None:
+        monkeypatch.delenv(runtime.OPT_OUT, raising=False)
+    else:
+        monkeypatch.setenv(runtime.OPT_OUT, setting)
+    src, ref, _ = room_pair(0)
+    hybridpoint.register(src, ref, tiny_model, rotation_search=False)
+    assert bool(calls) is tuned

@@ -27,6 +27,7 @@ from .model.checkpoint import load_checkpoint
 from .model.hybridpoint import HybridPoint
 from .geometry import apply_transform, inverse_transform
 from .registration.metrics import correspondence_inliers, evaluate_registration, relative_rotation_error
+from .runtime import tune_allocator_unless_opted_out
 
 # Coordinates beyond this (in metres) lose float32 precision; such clouds are shifted before the model.
 _CENTER_BEYOND = 1e3
@@ -390,6 +391,7 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
     from .registration import rotation_search as rs
 
     _check_register_options(scale, voxelize, num_correspondences, memory_limit)
+    tune_allocator_unless_opted_out()
     mode = rs.normalize_mode(os.environ.get("HYBRIDPOINT_ROTATION_SEARCH", "auto") if rotation_search is None
                              else rotation_search)
     src, ref = as_points(src, "src"), as_points(ref, "ref")  # read files once

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from hybridpoint.model.sinkhorn import LearnableLogOptimalTransport
+from hybridpoint.model.sinkhorn import LearnableLogOptimalTransport, _kernel
 
 
 def random_patches(seed: int, b: int = 40, n: int = 24, m: int = 20):
@@ -59,3 +59,19 @@ def test_settled_patches_set_aside_change_nothing(iterations, dtype):
     plan = (torch.log(a)[:, :, None] + torch.log(b)[:, None, :])[valid]
     plan_ref = (torch.log(a_ref)[:, :, None] + torch.log(b_ref)[:, None, :])[valid]
     torch.testing.assert_close(plan, plan_ref, rtol=0, atol=1e-6 if dtype == torch.float32 else 1e-7)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_kernel_is_exp_bit_for_bit(dtype):
+    """The kernel skips exp's slow path on the masked (-inf) entries and gives exp's bits everywhere, underflow
+    (subnormals, 0) and nan included."""
+    g = torch.Generator().manual_seed(4)
+    x = torch.cat([torch.tensor([-1e12, -800.0, -745.0, -708.0, -103.0, -87.5, -87.0, 0.0, float("nan")]),
+                   -torch.rand(1000, generator=g) * 800.0]).to(dtype)
+    masked = torch.rand(len(x), generator=g) < 0.8
+    masked[:9] = False
+    x = x.masked_fill(masked, -float("inf"))
+    kernel = _kernel(x, (~masked).to(dtype))
+    plain = torch.exp(x)
+    assert torch.equal(kernel.isnan(), plain.isnan()) and bool(kernel.isnan().any())
+    assert torch.equal(kernel.nan_to_num(), plain.nan_to_num())

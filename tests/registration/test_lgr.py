@@ -1,10 +1,11 @@
-"""LGR's inlier counting in cache-sized blocks, and its exp of the log assignment."""
+"""LGR's inlier test (one float64 GEMM, in cache-sized blocks) and its exp of the log assignment."""
 
 from __future__ import annotations
 
 import torch
 
 from hybridpoint.config import get_config
+from hybridpoint.geometry import apply_transform
 from hybridpoint.registration import lgr
 
 
@@ -17,14 +18,34 @@ def _transforms(h: int, seed: int = 0) -> torch.Tensor:
     return T
 
 
-def test_inlier_counts_in_blocks_are_those_of_all_hypotheses_at_once(monkeypatch):
+def _direct(ref: torch.Tensor, src: torch.Tensor, T: torch.Tensor, radius: float) -> torch.Tensor:
+    """(h, V) residual < radius, the residuals computed directly in float64."""
+    return torch.linalg.norm(ref.double() - apply_transform(src.double().unsqueeze(0), T.double()), dim=2) < radius
+
+
+def test_inlier_counts_in_blocks_are_the_direct_residuals(monkeypatch):
     g = torch.Generator().manual_seed(1)
-    src = torch.randn(700, 3, generator=g)
+    src = torch.randn(700, 3, generator=g) + torch.tensor([40.0, -25.0, 3.0])  # far from the origin (LiDAR)
     ref = src + torch.randn(700, 3, generator=g) * 0.05
     T = _transforms(37)
-    at_once = (torch.linalg.norm(ref - lgr.apply_transform(src.unsqueeze(0), T), dim=2) < 0.1).sum(1)
-    monkeypatch.setattr(lgr, "_CACHE_FLOATS", 3 * 700 * 5)  # blocks of 5 hypotheses (and a last one of 2)
-    assert torch.equal(lgr._inlier_counts(ref, src, T, 0.1), at_once)
+    T[:2] = torch.eye(4)
+    T[1, :3, 3] = 0.03  # two hypotheses near the truth, 35 far from it
+    monkeypatch.setattr(lgr, "_CACHE_FLOATS", 2 * 700 * 5)  # blocks of 5 hypotheses (and a last one of 2)
+    counts = lgr._InlierTest(ref, src, 0.1).counts(T)
+    assert torch.equal(counts, _direct(ref, src, T, 0.1).sum(1))
+    assert 0 < int(counts[1]) < int(counts[0]) < 700  # the radius splits them
+
+
+def test_inlier_test_decides_residuals_a_micrometre_from_the_radius():
+    """The expanded squared residual keeps float64 precision: residuals 1e-6 m on either side of the radius."""
+    g = torch.Generator().manual_seed(3)
+    src = (torch.rand(400, 3, generator=g, dtype=torch.float64) - 0.5) * 6.0
+    directions = torch.nn.functional.normalize(torch.randn(400, 3, generator=g, dtype=torch.float64), dim=1)
+    offsets = torch.where(torch.arange(400) % 2 == 0, 0.1 - 1e-6, 0.1 + 1e-6).to(torch.float64)
+    T = _transforms(3).double()
+    ref = apply_transform(src, T[1]) + directions * offsets.unsqueeze(1)
+    inside = lgr._InlierTest(ref, src, 0.1)(T)[1]
+    assert torch.equal(inside, torch.arange(400) % 2 == 0)
 
 
 def test_masked_and_improbable_entries_give_no_correspondence():

@@ -24,6 +24,19 @@ def _log_spread(b: torch.Tensor, previous: torch.Tensor) -> torch.Tensor:
     return ratio.masked_fill(~valid, -torch.inf).amax(1) - ratio.masked_fill(~valid, torch.inf).amin(1)
 
 
+def _kernel(shifted: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """``exp(shifted)`` of the (B, N, M) shifted scores, which are -inf where ``valid`` (B, N, M, 0 or 1) is 0.
+
+    On CPUs torch's exp takes a slow path for inputs whose result underflows, -inf included: 10-40x a normal exp,
+    and most of a patch's entries are masked. They get exp(0) instead and are then zeroed: the same bits."""
+    return torch.exp(_finite(shifted)).mul_(valid)
+
+
+def _finite(x: torch.Tensor) -> torch.Tensor:
+    """x with -inf replaced by 0 (nan and +inf kept)."""
+    return x.nan_to_num(nan=torch.nan, posinf=torch.inf, neginf=0.0)
+
+
 class LearnableLogOptimalTransport(nn.Module):
     def __init__(self, num_iterations: int = 100):
         super().__init__()
@@ -85,11 +98,12 @@ class LearnableLogOptimalTransport(nn.Module):
         c = shifted.amax(dim=1, keepdim=True)
         c = torch.where(torch.isfinite(c), c, torch.zeros_like(c))
         shifted.sub_(c)
-        # float32 while every valid entry stays a normal number (> e^-80), else float64.
-        low = shifted.masked_fill(pad_mask, 0.0).amin()
+        # float32 while every valid entry stays a normal number (> e^-80), else float64. (The masked entries are
+        # the only -inf; nan_to_num is several times faster than masked_fill.)
+        low = _finite(shifted).amin()
         dtype = torch.float32 if float(low) > -80.0 else torch.float64
         shifted = shifted.to(dtype)
-        kernel = torch.exp(shifted)  # masked entries: exp(-inf) = 0
+        kernel = _kernel(shifted, (~pad_mask).to(dtype))  # masked entries: 0
         kernel_t = kernel.transpose(1, 2).contiguous()
         mu, nu = torch.exp(log_mu.to(dtype)), torch.exp(log_nu.to(dtype))
         # Products of a tiny scaling and a tiny kernel entry underflow to subnormals, which are ~20x slower on x86

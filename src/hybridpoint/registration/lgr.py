@@ -12,7 +12,6 @@ from dataclasses import dataclass, field
 import torch
 
 from ..config import FineMatchingConfig
-from ..geometry import apply_transform
 from .procrustes import weighted_procrustes
 
 _CACHE_FLOATS = 1 << 19  # a block of this many floats (2 MB) stays in a core's L2 cache
@@ -48,25 +47,45 @@ def correspondence_matrix(score_mat: torch.Tensor, ref_knn_masks: torch.Tensor, 
     return corr & (ref_knn_masks.unsqueeze(2) & src_knn_masks.unsqueeze(1))  # (P, K, K) & (P, K, 1) & (P, 1, K)
 
 
-def _inlier_scores(ref: torch.Tensor, src: torch.Tensor, scores: torch.Tensor, transform: torch.Tensor,
-                   radius: float) -> torch.Tensor:
-    residuals = torch.linalg.norm(ref - apply_transform(src, transform), dim=-1)  # (C,)
-    return scores * (residuals < radius).to(scores.dtype)
+class _InlierTest:
+    """Whether ``|ref - (R src + t)| < radius`` for fixed (V, 3) correspondences under many transforms.
 
+    One (h, 26) x (26, V) GEMM in float64 instead of (h, V, 3) residuals: with both clouds centred,
+    ``|q - R p - t|² = |q|² + pᵀ(RᵀR)p + |t|² - 2 q·t + 2 (Rᵀt)·p - 2 qᵀR p``, where ``qᵀR p`` and ``pᵀ(RᵀR)p``
+    are dot products of flattened matrices with the outer products q pᵀ and p pᵀ. That holds for any R (a float32
+    rotation is orthonormal to ~1e-7 only, too little to replace ``|R p|²`` by ``|p|²``), and its round-off
+    (~1e-14 m² at these extents) is far below a float32 residual's: it decides as the float32 reference does
+    except within float32 round-off of the radius."""
 
-def _residuals(ref: torch.Tensor, src: torch.Tensor, transforms: torch.Tensor) -> torch.Tensor:
-    """|ref - T src| of the (V, 3) correspondences under each of the (h, 4, 4) transforms: (h, V)."""
-    return torch.linalg.norm(ref - apply_transform(src.unsqueeze(0), transforms), dim=2)
+    def __init__(self, ref: torch.Tensor, src: torch.Tensor, radius: float):
+        wide = torch.float32 if ref.device.type == "mps" else torch.float64  # MPS has no float64
+        ref, src = ref.to(wide), src.to(wide)
+        self.ref_centre, self.src_centre = ref.mean(0), src.mean(0)
+        q, p = ref - self.ref_centre, src - self.src_centre  # (V, 3) each
+        self.per_corr = torch.cat([(q.unsqueeze(2) * p.unsqueeze(1)).reshape(-1, 9),
+                                   (p.unsqueeze(2) * p.unsqueeze(1)).reshape(-1, 9), q, p,
+                                   q.square().sum(1, keepdim=True), q.new_ones(len(q), 1)], 1).T.contiguous()  # (26, V)
+        self.radius_sq = float(radius) ** 2
 
+    def __call__(self, transforms: torch.Tensor) -> torch.Tensor:
+        """(h, 4, 4) transforms src → ref -> (h, V) bool."""
+        T = transforms.to(self.per_corr.dtype)
+        R = T[:, :3, :3]
+        t = T[:, :3, 3] + R @ self.src_centre - self.ref_centre  # (h, 3): the translation between the centred clouds
+        Rt = R.transpose(1, 2)
+        per_hyp = torch.cat([-2.0 * R.reshape(-1, 9), (Rt @ R).reshape(-1, 9), -2.0 * t,
+                             2.0 * (Rt @ t.unsqueeze(2)).squeeze(2), t.new_ones(len(t), 1),
+                             t.square().sum(1, keepdim=True)], 1)  # (h, 26)
+        return (per_hyp @ self.per_corr) < self.radius_sq  # (h, V): squared residuals against radius²
 
-def _inlier_counts(ref: torch.Tensor, src: torch.Tensor, transforms: torch.Tensor, radius: float) -> torch.Tensor:
-    """How many of the (V, 3) correspondences each of the (H, 4, 4) transforms maps within ``radius``: (H,).
+    def counts(self, transforms: torch.Tensor) -> torch.Tensor:
+        """(H, 4, 4) -> (H,) inliers each, in blocks of hypotheses whose (h, V) residuals stay in the cache."""
+        block = max(1, _CACHE_FLOATS // max(1, 2 * self.per_corr.shape[1]))  # float64: two floats an entry
+        return torch.cat([self(transforms[i:i + block]).sum(1) for i in range(0, len(transforms), block)])
 
-    In blocks of hypotheses whose (h, V, 3) residuals stay in the cache: the same residuals as all H at once,
-    without (H, V, 3) temporaries of tens of MB."""
-    block = max(1, _CACHE_FLOATS // max(1, 3 * len(ref)))
-    return torch.cat([(_residuals(ref, src, transforms[i:i + block]) < radius).sum(1)
-                      for i in range(0, len(transforms), block)])
+    def scores(self, scores: torch.Tensor, transform: torch.Tensor) -> torch.Tensor:
+        """The (V,) ``scores`` zeroed where the (4, 4) transform leaves a correspondence outside the radius."""
+        return scores * self(transform.unsqueeze(0))[0].to(scores.dtype)
 
 
 def local_to_global_registration(ref_knn_points: torch.Tensor, src_knn_points: torch.Tensor,
@@ -110,6 +129,7 @@ def local_to_global_registration(ref_knn_points: torch.Tensor, src_knn_points: t
     else:
         ver_scores, ver_ref, ver_src = scores, ref_corr, src_corr
 
+    inliers = _InlierTest(ver_ref, ver_src, cfg.acceptance_radius)
     # Correspondences of one patch are consecutive (row-major nonzero): one chunk per patch.
     counts = torch.bincount(patch_idx, minlength=corr_mat.shape[0])  # (P,) correspondences per patch
     present = counts > 0
@@ -127,19 +147,18 @@ def local_to_global_registration(ref_knn_points: torch.Tensor, src_knn_points: t
         batch_src = src_corr[gather] * valid.unsqueeze(-1)
         batch_w = scores[gather] * valid  # (H, max_corr)
         local = weighted_procrustes(batch_src, batch_ref, batch_w)  # (H, 4, 4)
-        inlier_counts = _inlier_counts(ver_ref, ver_src, local, cfg.acceptance_radius)  # (H,)
+        inlier_counts = inliers.counts(local)  # (H,)
         best = int(inlier_counts.argmax())
-        cur_scores = ver_scores * (_residuals(ver_ref, ver_src, local[best:best + 1])[0] < cfg.acceptance_radius).to(
-            ver_scores.dtype)
+        cur_scores = inliers.scores(ver_scores, local[best])
         debug.update(local_transforms=local, local_inlier_counts=inlier_counts, best_index=best)
     else:
         transform = weighted_procrustes(ver_src, ver_ref, ver_scores)
         refinements.append(transform)
-        cur_scores = _inlier_scores(ver_ref, ver_src, ver_scores, transform, cfg.acceptance_radius)
+        cur_scores = inliers.scores(ver_scores, transform)
     transform = weighted_procrustes(ver_src, ver_ref, cur_scores)
     refinements.append(transform)
     for _ in range(cfg.num_refinement_steps - 1):
-        cur_scores = _inlier_scores(ver_ref, ver_src, ver_scores, transform, cfg.acceptance_radius)
+        cur_scores = inliers.scores(ver_scores, transform)
         transform = weighted_procrustes(ver_src, ver_ref, cur_scores)
         refinements.append(transform)
     debug["refinement_transforms"] = torch.stack(refinements)
