@@ -142,9 +142,10 @@ def test_install_weights_round_trip(indoor, monkeypatch, tmp_path, from_path):
 
 
 @pytest.mark.slow
-def test_rotation_search_recovers_a_street_turned_around():
-    """The outdoor model alone fails on a source turned 180° about the vertical; the default yaw search finds it
-    and says so; a single pass (``rotation_search=False``) that reports success must be right."""
+def test_a_street_turned_around_is_registered_and_flagged():
+    """A source turned 180° about the vertical: a single pass (``rotation_search=False``) that reports success
+    must be right; the default call is right and says so; a search that always runs (``"on"``) tries the other
+    yaw seeds and still ends right."""
     src, ref, T_gt = sample_pair("street")
     c = src.mean(axis=0)
     turn = np.eye(4)
@@ -156,6 +157,9 @@ def test_rotation_search_recovers_a_street_turned_around():
     assert single.num_hypotheses == 1
     if single.success:
         assert M.kitti_success(T_gt_turned, single.transform, 5.0, 2.0)
-    searched = hybridpoint.register(turned, ref, rotation_search="auto")
+    default = hybridpoint.register(turned, ref)
+    assert default.success, default.failure_reason
+    assert M.kitti_success(T_gt_turned, default.transform, 5.0, 2.0)
+    searched = hybridpoint.register(turned, ref, rotation_search="on")
     assert searched.success and searched.num_hypotheses > 1, searched.failure_reason
     assert M.kitti_success(T_gt_turned, searched.transform, 5.0, 2.0)

@@ -342,6 +342,9 @@ def _presets() -> dict[str, Config]:
         transformer={"input_dim": 512, "hidden_dim": 32, "output_dim": 64},
         coarse={"num_targets": 64},
         fine={"num_points_in_patch": 64},
+        # Warm-started from the run without extra rotation: one cloud turned about the up axis by any yaw (uniform
+        # in ±180°) and tilted by up to 3° (a LiDAR's mounting, the road's slope).
+        train={"augmentation_max_angle": 180.0, "augmentation_axis": "z", "augmentation_tilt": 3.0},
     )
     return presets
 
