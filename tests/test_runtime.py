@@ -43,3 +43,19 @@ def test_register_tunes_the_allocator_unless_opted_out(monkeypatch, tiny_model, 
     src, ref, _ = room_pair(0)
     hybridpoint.register(src, ref, tiny_model, rotation_search=False)
     assert bool(calls) is tuned
+
+
+@pytest.mark.parametrize("setting, tuned", [(None, True), ("0", False)])
+def test_the_cli_tunes_the_allocator_unless_opted_out(monkeypatch, setting, tuned):
+    from hybridpoint import cli
+
+    calls = []
+    monkeypatch.setattr(runtime, "tune_allocator", lambda: calls.append(1) or True)
+    if setting is None:
+        monkeypatch.delenv(runtime.OPT_OUT, raising=False)
+    else:
+        monkeypatch.setenv(runtime.OPT_OUT, setting)
+    with pytest.raises(SystemExit) as exit_info:
+        cli.main(["--help"])
+    assert exit_info.value.code == 0
+    assert bool(calls) is tuned

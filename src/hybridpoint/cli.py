@@ -811,9 +811,10 @@ def main(argv: list[str] | None = None) -> None:
     """Entry point: the project's typed errors become one-line messages with exit code 2."""
     logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stderr)
     warnings.showwarning = lambda msg, *a, **k: typer.echo(f"hybridpoint: warning: {msg}", err=True)
-    from .runtime import tune_allocator
+    from .runtime import tune_allocator_unless_opted_out
 
-    tune_allocator()  # a short-lived process: keep freed buffers for reuse (~15 % faster on small machines)
+    # A short-lived process: keep freed buffers for reuse (~15 % faster on small machines), as register() does.
+    tune_allocator_unless_opted_out()
     try:
         app(args=argv)  # standalone: usage errors print a message and exit 2, typer.Exit gives its code
     except HybridPointError as exc:

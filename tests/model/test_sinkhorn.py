@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from hybridpoint.model.sinkhorn import LearnableLogOptimalTransport, _kernel
+from hybridpoint.model.sinkhorn import LearnableLogOptimalTransport, _finite, _kernel
 
 
 def random_patches(seed: int, b: int = 40, n: int = 24, m: int = 20):
@@ -71,7 +71,7 @@ def test_kernel_is_exp_bit_for_bit(dtype):
     masked = torch.rand(len(x), generator=g) < 0.8
     masked[:9] = False
     x = x.masked_fill(masked, -float("inf"))
-    kernel = _kernel(x, (~masked).to(dtype))
+    kernel = _kernel(_finite(x), (~masked).to(dtype))
     plain = torch.exp(x)
     assert torch.equal(kernel.isnan(), plain.isnan()) and bool(kernel.isnan().any())
     assert torch.equal(kernel.nan_to_num(), plain.nan_to_num())

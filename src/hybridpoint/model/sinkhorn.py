@@ -24,12 +24,13 @@ def _log_spread(b: torch.Tensor, previous: torch.Tensor) -> torch.Tensor:
     return ratio.masked_fill(~valid, -torch.inf).amax(1) - ratio.masked_fill(~valid, torch.inf).amin(1)
 
 
-def _kernel(shifted: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-    """``exp(shifted)`` of the (B, N, M) shifted scores, which are -inf where ``valid`` (B, N, M, 0 or 1) is 0.
+def _kernel(finite: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """``exp(shifted)`` of the (B, N, M) shifted scores, which are -inf where ``valid`` (B, N, M, 0 or 1) is 0,
+    given ``finite = _finite(shifted)``.
 
     On CPUs torch's exp takes a slow path for inputs whose result underflows, -inf included: 10-40x a normal exp,
     and most of a patch's entries are masked. They get exp(0) instead and are then zeroed: the same bits."""
-    return torch.exp(_finite(shifted)).mul_(valid)
+    return torch.exp(finite).mul_(valid)
 
 
 def _finite(x: torch.Tensor) -> torch.Tensor:
@@ -100,10 +101,11 @@ class LearnableLogOptimalTransport(nn.Module):
         shifted.sub_(c)
         # float32 while every valid entry stays a normal number (> e^-80), else float64. (The masked entries are
         # the only -inf; nan_to_num is several times faster than masked_fill.)
-        low = _finite(shifted).amin()
+        finite = _finite(shifted)
+        low = finite.amin()
         dtype = torch.float32 if float(low) > -80.0 else torch.float64
         shifted = shifted.to(dtype)
-        kernel = _kernel(shifted, (~pad_mask).to(dtype))  # masked entries: 0
+        kernel = _kernel(finite.to(dtype), (~pad_mask).to(dtype))  # masked entries: 0
         kernel_t = kernel.transpose(1, 2).contiguous()
         mu, nu = torch.exp(log_mu.to(dtype)), torch.exp(log_nu.to(dtype))
         # Products of a tiny scaling and a tiny kernel entry underflow to subnormals, which are ~20x slower on x86
