@@ -523,3 +523,16 @@ def test_search_passes_run_the_backbone_on_the_source_rows_only(tiny_model, monk
     monkeypatch.setattr(KPConvFPN, "forward_with_reference", None)  # would raise if called
     hybridpoint.register(src, ref, tiny_model, rotation_search=False, refine=None)
     assert rows == [n_ref + n_src]
+
+
+@pytest.mark.parametrize("mode", ["auto", "on", "off"])
+def test_a_degenerate_cloud_fails_without_a_search(tiny_model, mode):
+    """A plane against a room: whatever the first pass says, the result is a failure that names the plane, and no
+    rotated hypothesis is tried (none could constrain the motions the plane leaves free)."""
+    room = room_cloud(0)
+    rng = np.random.default_rng(0)
+    plane = np.c_[rng.uniform(0, 2, (4000, 2)), rng.normal(scale=0.002, size=4000)]
+    result = hybridpoint.register(plane, room, tiny_model, rotation_search=mode, refine=None)
+    assert not result.success and result.num_hypotheses == 1
+    assert result.failure_reason.startswith("the source cloud on its own leaves a motion unconstrained")
+    assert result.diagnostics["source_constraint"] < 0.005

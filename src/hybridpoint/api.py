@@ -365,7 +365,9 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
             copies of the source (by each pass's own estimate, then by seed rotations;
             :mod:`.registration.rotation_search`) until one succeeds, check that success against its rivals, and
             keep the most confident result; ``"on"``: run the whole search plan (at most 48 passes); ``"off"`` /
-            False: the paper's single pass (the reference's computation exactly). None (default):
+            False: the paper's single pass (the reference's computation exactly). Either way, when the first pass
+            fails and one cloud on its own is degenerate (a plane, a line, a sphere), the result is a failure that
+            says so, without a search. None (default):
             ``$HYBRIDPOINT_ROTATION_SEARCH``, else ``"auto"``.
         search_space: ``"so3"`` (any rotation; default for indoor models) or ``"yaw"`` (about +z, for
             gravity-aligned LiDAR; default for outdoor models, i.e. an input grid of 10 cm or more).
@@ -443,7 +445,12 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
     # so a first pass and a search pass that fit equally well are a tie.
     best_raw = best_verdict.confidence
     candidates = [(best, best_verdict, best_raw)]
-    if mode == "on" or (mode == "auto" and best_verdict.confidence < rs.DECISIVE):
+    t0 = time.perf_counter()
+    degenerate = None if best_verdict.success else assessor.degenerate(best_verdict)
+    timings["assessment"] += time.perf_counter() - t0
+    if degenerate is not None:  # a plane, a line, a sphere: no rotation can help
+        best_verdict = degenerate
+    elif mode == "on" or (mode == "auto" and best_verdict.confidence < rs.DECISIVE):
         center = src_pts.astype(np.float64).mean(axis=0)
         planes = _plane_hypotheses(ref_pts, src_pts, cfg, timings) if space == "so3" else None
         if space == "yaw":

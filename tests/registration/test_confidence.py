@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from hybridpoint.registration.confidence import (
+    DEGENERATE_CLOUD,
     GATES,
     RIVAL_MARGIN,
     SEARCH_BAR,
@@ -50,6 +51,28 @@ def test_degenerate_shapes_are_never_a_success(shape):
     assert verdict.features["overlap"] > 0.95 and verdict.features["inlier_ratio"] == 1.0
     assert verdict.features["constraint"] < GATES["constraint"] / 4
     assert not verdict.success and verdict.failure_reason
+
+
+@pytest.mark.parametrize("shape", [_plane, _sphere, _line])
+@pytest.mark.parametrize("which", ["reference", "source"])
+def test_a_degenerate_cloud_fails_whatever_the_estimate(shape, which):
+    room = room_cloud(0)
+    ref, src = (shape(), room) if which == "reference" else (room, shape())
+    assessor = Assessor(ref, src, distance=0.05, acceptance_radius=0.1, cell=0.2)
+    ref_c, src_c = assessor.cloud_constraints()
+    assert (ref_c if which == "reference" else src_c) < DEGENERATE_CLOUD / 2
+    assert (src_c if which == "reference" else ref_c) > 4 * DEGENERATE_CLOUD  # the room
+    weak = Assessment(0.3, False, "weak", {"overlap": 0.1})
+    verdict = assessor.degenerate(weak)
+    assert verdict is not None and not verdict.success and verdict.confidence == 0.3
+    assert verdict.failure_reason.startswith(f"the {which} cloud on its own") and verdict.features["overlap"] == 0.1
+
+
+def test_rooms_are_not_degenerate_clouds():
+    room = room_cloud(0)
+    assessor = Assessor(room, room_cloud(1), distance=0.05, acceptance_radius=0.1, cell=0.2)
+    assert min(assessor.cloud_constraints()) > 4 * DEGENERATE_CLOUD
+    assert assessor.degenerate(Assessment(0.3, False, "weak", {})) is None
 
 
 def test_a_room_aligned_with_itself_is_constrained():

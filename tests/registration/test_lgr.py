@@ -64,3 +64,29 @@ def test_masked_and_improbable_entries_give_no_correspondence():
     pairs = result.debug["corr_mat_nonzero"]
     assert len(pairs) == p * k and torch.equal(pairs[:, 1], pairs[:, 2])
     torch.testing.assert_close(result.transform, torch.eye(4), atol=1e-5, rtol=0)
+
+
+def _reference_correspondence_matrix(score_mat, ref_masks, src_masks, k, threshold, mutual):
+    """The reference's formulation: scatter the top-k values of every row / column, then threshold."""
+    row_vals, row_idx = score_mat.topk(k=min(k, score_mat.shape[2]), dim=2)
+    ref_sel = torch.zeros_like(score_mat).scatter_(2, row_idx, row_vals) > threshold
+    col_vals, col_idx = score_mat.topk(k=min(k, score_mat.shape[1]), dim=1)
+    src_sel = torch.zeros_like(score_mat).scatter_(1, col_idx, col_vals) > threshold
+    corr = (ref_sel & src_sel) if mutual else (ref_sel | src_sel)
+    return corr & (ref_masks.unsqueeze(2) & src_masks.unsqueeze(1))
+
+
+def test_correspondence_matrix_is_the_reference_selection_ties_included():
+    gen = torch.Generator().manual_seed(0)
+    for trial in range(120):
+        p, n, m = torch.randint(1, 30, (3,), generator=gen).tolist()
+        probs = torch.softmax(torch.randn(p, n, m, generator=gen) * 6 * torch.rand(1, generator=gen), dim=2)
+        if trial % 3 == 0:
+            probs = (probs * 10).round() / 10  # many exact ties, some straddling the k-th place
+        threshold, k = [0.0, 0.01, 0.05, 0.2][trial % 4], [1, 2, 3, 5][(trial // 4) % 4]
+        ref_masks = torch.rand(p, n, generator=gen) > 0.2
+        src_masks = torch.rand(p, m, generator=gen) > 0.2
+        for mutual in (True, False):
+            got = lgr.correspondence_matrix(probs, ref_masks, src_masks, k, threshold, mutual)
+            want = _reference_correspondence_matrix(probs, ref_masks, src_masks, k, threshold, mutual)
+            assert got.dtype == torch.bool and torch.equal(got, want), (trial, k, threshold, mutual)

@@ -12,6 +12,9 @@ The criterion looks only at the estimate and the two clouds (never at ground tru
   over the overlapping pairs (normals from the reference). A plane, a line, a cylinder or a sphere leaves some
   motion unconstrained and gives ~0, whatever the other numbers say.
 
+A cloud that constrains nothing on its own (``Assessor.degenerate``: its constraint against itself below
+``DEGENERATE_CLOUD``) makes every estimate a failure, so a rotation search is not even tried.
+
 ``confidence`` is the weakest of smooth steps over these (:data:`CRITERIA`, each 0.5 at its threshold), so
 ``success`` (``confidence >= 0.5``) needs every one to hold and a degenerate pair is never a confident answer.
 The thresholds were chosen on synthetic positives and negatives only (``benchmarks/calibrate_confidence.py``).
@@ -39,6 +42,9 @@ CRITERIA = {
 # A wrong estimate can still reach 40 cells where a room corner fits a box corner; then the overlap must be large.
 STRONG = {"inlier_cells": (70.0, 0.25, True), "overlap": (0.45, 0.05, False)}
 GATES = {"num_inliers": 10, "constraint": 0.02, "overlap": 0.05}
+# A cloud whose own constraint is below this (planes 0.001, rods 0.0001-0.0003, spheres 0.002, flat ground 0 among the
+# synthetic negatives; synthetic rooms and streets 0.028 and more) cannot be registered under any rotation.
+DEGENERATE_CLOUD = 0.005
 MAX_CHECK_POINTS = 4096  # source points used for the overlap and constraint features
 NORMAL_NEIGHBORS = 12
 
@@ -74,7 +80,9 @@ class Assessor:
         self.acceptance_radius = float(acceptance_radius)
         self.cell = float(cell)
         self.tree = cKDTree(self.ref)
+        self.seed = seed
         self._normals: dict[int, np.ndarray] = {}
+        self._cloud_constraints: tuple[float, float] | None = None
 
     def features(self, transform: np.ndarray, ref_corr: np.ndarray, src_corr: np.ndarray) -> dict[str, float]:
         """The criterion's inputs for ``transform`` (4, 4) src → ref and the (C, 3) correspondences."""
@@ -103,25 +111,60 @@ class Assessor:
         ref_idx = np.unique(ref_idx)
         if len(ref_idx) < 6:
             return 0.0
-        q = self.ref[ref_idx]
-        n = self._normals_of(ref_idx)
-        c = q.mean(axis=0)
-        length = np.sqrt(np.mean(np.sum((q - c) ** 2, axis=1))) or 1.0
-        J = np.concatenate([np.cross((q - c) / length, n), n], axis=1)  # (K, 6)
-        eig = np.linalg.eigvalsh(J.T @ J / len(J))  # ascending
-        return float(max(eig[0], 0.0) / eig[-1]) if eig[-1] > 0 else 0.0
+        return information_ratio(self.ref[ref_idx], self._normals_of(ref_idx))
+
+    def degenerate(self, verdict: Assessment) -> Assessment | None:
+        """``verdict`` as a failure when the reference or the source on its own leaves a motion unconstrained
+        (its constraint against itself, :meth:`cloud_constraints`, below ``DEGENERATE_CLOUD``): then no estimate
+        can be trusted, under any rotation, and a rotation search is pointless. None when both clouds are fine."""
+        for name, value in zip(("reference", "source"), self.cloud_constraints()):
+            if value < DEGENERATE_CLOUD:
+                reason = (f"the {name} cloud on its own leaves a motion unconstrained (a plane, a line or a "
+                          f"sphere-like shape; its constraint {value:.4f}), so no estimate can be trusted")
+                features = {**verdict.features, f"{name}_constraint": value}
+                return Assessment(0.0 if verdict.success else verdict.confidence, False, reason, features)
+        return None
+
+    def cloud_constraints(self) -> tuple[float, float]:
+        """The constraint of each cloud against itself (the reference on at most ``MAX_CHECK_POINTS`` of its
+        points, the source on its checked subset), computed once."""
+        if self._cloud_constraints is None:
+            idx = np.arange(len(self.ref))
+            if len(idx) > MAX_CHECK_POINTS:
+                idx = np.random.default_rng(self.seed).choice(len(idx), MAX_CHECK_POINTS, replace=False)
+            ref = self._constraint(idx)
+            src = information_ratio(self.src, estimate_normals(self.src, cKDTree(self.src))) if len(self.src) >= 6 \
+                else 0.0
+            self._cloud_constraints = (ref, src)
+        return self._cloud_constraints
 
     def _normals_of(self, ref_idx: np.ndarray) -> np.ndarray:
-        missing = [int(i) for i in ref_idx if int(i) not in self._normals]
-        if missing:
-            k = min(NORMAL_NEIGHBORS, len(self.ref))
-            _, nbr = self.tree.query(self.ref[missing], k=k)
-            nb = self.ref[nbr.reshape(len(missing), k)]  # (K, k, 3)
-            nb = nb - nb.mean(axis=1, keepdims=True)
-            _, vecs = np.linalg.eigh(np.einsum("kni,knj->kij", nb, nb))  # (K, 3, 3), ascending eigenvalues
-            for i, normal in zip(missing, vecs[:, :, 0]):
-                self._normals[i] = normal
+        missing = np.array([int(i) for i in ref_idx if int(i) not in self._normals], dtype=np.int64)
+        if len(missing):
+            for i, normal in zip(missing, estimate_normals(self.ref[missing], self.tree, self.ref)):
+                self._normals[int(i)] = normal
         return np.stack([self._normals[int(i)] for i in ref_idx])
+
+
+def information_ratio(q: np.ndarray, n: np.ndarray) -> float:
+    """Smallest over largest eigenvalue of the point-to-plane Gauss-Newton matrix ``Σ J Jᵀ / K``,
+    ``J = [(q - c)/L × n, n]``, of (K, 3) points q with unit normals n (0 when it vanishes)."""
+    c = q.mean(axis=0)
+    length = np.sqrt(np.mean(np.sum((q - c) ** 2, axis=1))) or 1.0
+    J = np.concatenate([np.cross((q - c) / length, n), n], axis=1)  # (K, 6)
+    eig = np.linalg.eigvalsh(J.T @ J / len(J))  # ascending
+    return float(max(eig[0], 0.0) / eig[-1]) if eig[-1] > 0 else 0.0
+
+
+def estimate_normals(queries: np.ndarray, tree: cKDTree, cloud: np.ndarray | None = None) -> np.ndarray:
+    """(K, 3) unit normals at ``queries`` from the covariance of their ``NORMAL_NEIGHBORS`` nearest points of
+    ``cloud`` (the tree's points; default ``queries``), smallest eigenvector."""
+    cloud = queries if cloud is None else cloud
+    k = min(NORMAL_NEIGHBORS, len(cloud))
+    _, nbr = tree.query(queries, k=k)
+    nb = cloud[nbr.reshape(len(queries), k)]  # (K, k, 3)
+    nb = nb - nb.mean(axis=1, keepdims=True)
+    return np.linalg.eigh(np.einsum("kni,knj->kij", nb, nb))[1][:, :, 0]  # (K, 3): ascending eigenvalues
 
 
 def _step(x: float, threshold: float, width: float, log_scale: bool) -> float:

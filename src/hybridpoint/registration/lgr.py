@@ -37,14 +37,34 @@ def correspondence_matrix(score_mat: torch.Tensor, ref_knn_masks: torch.Tensor, 
     Returns:
         (P, K, K) bool.
     """
-    k_row = min(k, score_mat.shape[2])
-    k_col = min(k, score_mat.shape[1])
-    row_vals, row_idx = score_mat.topk(k=k_row, dim=2)  # (P, K, k_row)
-    ref_sel = torch.zeros_like(score_mat).scatter_(2, row_idx, row_vals) > confidence_threshold  # (P, K, K)
-    col_vals, col_idx = score_mat.topk(k=k_col, dim=1)  # (P, k_col, K)
-    src_sel = torch.zeros_like(score_mat).scatter_(1, col_idx, col_vals) > confidence_threshold
-    corr = (ref_sel & src_sel) if mutual else (ref_sel | src_sel)
-    return corr & (ref_knn_masks.unsqueeze(2) & src_knn_masks.unsqueeze(1))  # (P, K, K) & (P, K, 1) & (P, 1, K)
+    # As 0/1 bytes: torch's broadcasting bool kernels are ~10x slower than uint8 arithmetic on CPU.
+    ref_sel = _top_k_above(score_mat, k, 2, confidence_threshold).view(torch.uint8)  # (P, K, K)
+    src_sel = _top_k_above(score_mat, k, 1, confidence_threshold).view(torch.uint8)
+    corr = (ref_sel * src_sel) if mutual else (ref_sel | src_sel)
+    masks = ref_knn_masks.to(torch.uint8).unsqueeze(2) * src_knn_masks.to(torch.uint8).unsqueeze(1)  # (P, K, K)
+    return corr.mul_(masks).view(torch.bool)
+
+
+def _top_k_above(scores: torch.Tensor, k: int, dim: int, threshold: float) -> torch.Tensor:
+    """(P, N, M) bool: entries above ``threshold`` that are among the k largest along ``dim`` (1 or 2), exactly
+    the reference's ``scatter(topk) > threshold``, ties included.
+
+    Where a line has at most k entries above the threshold, all of them are among its k largest (each is larger
+    than every other entry), so ``topk`` only runs on the few lines with more. (A probability line holds at most
+    1 / threshold of them; torch's CPU topk over many short lines costs ~20x the comparison.)"""
+    above = scores > threshold
+    if k >= scores.shape[dim]:
+        return above
+    crowded = above.view(torch.uint8).sum(dim, dtype=torch.int32) > k  # (P, M) or (P, N): where the top k decides
+    if bool(crowded.any()):
+        p, line = torch.nonzero(crowded, as_tuple=True)
+        lines = scores[p, :, line] if dim == 1 else scores[p, line]  # (L, N) or (L, M)
+        top = torch.zeros_like(lines, dtype=torch.bool).scatter_(1, lines.topk(k=k, dim=1)[1], True)
+        if dim == 1:
+            above[p, :, line] &= top
+        else:
+            above[p, line] &= top
+    return above
 
 
 class _InlierTest:
