@@ -453,6 +453,20 @@ def test_a_room_search_starts_from_the_plane_frame_hypotheses_and_stops_at_its_b
     assert [e["role"] for e in result.search_log[1:]] == ["seed"] * len(seeds)
     np.testing.assert_allclose(seeds[: len(planes.rotations)], planes.rotations[: len(seeds)], atol=1e-9)
     assert result.num_hypotheses == rs.PLANE_MAX_PASSES and not result.success
+    longer = hybridpoint.register(src, ref, tiny_model, rotation_search="auto", refine=None,
+                                  max_passes=rs.PLANE_MAX_PASSES + 3)
+    assert longer.num_hypotheses == rs.PLANE_MAX_PASSES + 3
+    assert [e["rotation"] for e in longer.search_log[:len(seeds) + 1]] == \
+        [e["rotation"] for e in result.search_log]  # the same plan, only longer
+    assert hybridpoint.register(src, ref, tiny_model, rotation_search="auto", refine=None,
+                                max_passes=1).num_hypotheses == 1
+
+
+@pytest.mark.parametrize("bad", [0, -3, 2.5, True, "24"])
+def test_max_passes_must_be_a_positive_integer(tiny_model, bad):
+    src, ref, _ = room_pair(0)
+    with pytest.raises(ConfigError, match="max_passes must be a positive integer"):
+        hybridpoint.register(src, ref, tiny_model, max_passes=bad)
 
 
 def test_a_yaw_search_tries_the_best_overlapping_turns_first(tiny_model, monkeypatch):

@@ -53,3 +53,10 @@ def test_bad_scale_is_one_line(hostile, value):
 def test_missing_cuda_device_is_one_line(hostile):
     proc = run("register", hostile / "src.ply", hostile / "ref.ply", "--device", "cuda:7")
     assert_one_line_error(proc, "cuda:7")
+
+
+@pytest.mark.parametrize("value", ["0", "-2", "many"])
+def test_bad_max_passes_is_a_usage_error(hostile, value):
+    """Refused by the option parser before any work, as every malformed option value is: exit 2, no traceback."""
+    proc = run("register", hostile / "src.ply", hostile / "ref.ply", "--max-passes", value, "--device", "cpu")
+    assert proc.returncode == 2 and "--max-passes" in proc.stderr and "Traceback" not in proc.stderr

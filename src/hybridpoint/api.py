@@ -346,7 +346,8 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
              num_correspondences: int | None = None, estimator: str = "lgr", ransac_iterations: int = 1000,
              seed: int | None = 0, memory_limit: int | str | None = None,
              max_correspondence_distance: float | None = None, refine: str | None = DEFAULT_REFINE,
-             rotation_search: bool | str | None = None, search_space: str | None = None) -> RegistrationResult:
+             rotation_search: bool | str | None = None, search_space: str | None = None,
+             max_passes: int | None = None) -> RegistrationResult:
     """Register ``src`` onto ``ref``: the rigid transform that maps src into ref.
 
     Args:
@@ -371,6 +372,9 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
             ``$HYBRIDPOINT_ROTATION_SEARCH``, else ``"auto"``.
         search_space: ``"so3"`` (any rotation; default for indoor models) or ``"yaw"`` (about +z, for
             gravity-aligned LiDAR; default for outdoor models, i.e. an input grid of 10 cm or more).
+        max_passes: the most network passes a search may run, the first included (default 24 when the clouds'
+            plane frames seed it, else 48). More finds more right answers on low-overlap pairs, at ~0.3-0.5 s a
+            pass (3DLoMatch mini: 29 right of 55 cases at 24, 33 at 40; ``benchmarks/bench_search_budget.py``).
         memory_limit: refuse (PointCloudError) before building anything when the estimated memory exceeds this
             (bytes or e.g. ``"8G"``; ``"off"`` disables); default ``$HYBRIDPOINT_MEMORY_LIMIT``, else 75 % of the
             available memory (see :mod:`hybridpoint.data.memory`).
@@ -393,6 +397,9 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
     from .registration import rotation_search as rs
 
     _check_register_options(scale, voxelize, num_correspondences, memory_limit)
+    if max_passes is not None and (isinstance(max_passes, bool) or not isinstance(max_passes, (int, np.integer))
+                                   or max_passes < 1):
+        raise ConfigError(f"max_passes must be a positive integer or None, got {max_passes!r}")
     tune_allocator_unless_opted_out()
     mode = rs.normalize_mode(os.environ.get("HYBRIDPOINT_ROTATION_SEARCH", "auto") if rotation_search is None
                              else rotation_search)
@@ -460,7 +467,7 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
         # Ranked seeds (plane frames, yaw overlap) start a few degrees from their answer: one follow-up is enough.
         ranked = bool(planes) or space == "yaw"
         plan = rs.SearchPlan(seeds, max_followups=1 if ranked else 3,
-                             max_passes=rs.PLANE_MAX_PASSES if planes else rs.MAX_PASSES)
+                             max_passes=int(max_passes or (rs.PLANE_MAX_PASSES if planes else rs.MAX_PASSES)))
         if ranked and not best.failed:
             # The best-ranked seed is a better bet than where a pass that did not succeed ended up: try it first.
             plan.defer_followup(best.transform[:3, :3])

@@ -56,6 +56,9 @@ RotationSearchOpt = typer.Option(
     "confident, also try the source turned (any rotation indoors, turns about the vertical outdoors) and keep the most "
     "confident; "
     "on: always; off: one pass (the paper).")
+MaxPassesOpt = typer.Option(None, "--max-passes", min=1, help="A rotation search's most network passes, the first "
+                            "included (default 24 with plane-frame seeds, else 48); more finds more low-overlap "
+                            "pairs, at ~0.3-0.5 s a pass.")
 RefineOpt = typer.Option("gicp", "--refine", help="Local refinement after the model: gicp (default), icp "
                          "(point-to-plane) or none (the model's transform as is).")
 
@@ -155,6 +158,7 @@ def register(
                                            "exist)."),
     estimator: str = typer.Option("lgr", help="lgr (default) or ransac over the same correspondences."),
     rotation_search: Optional[str] = RotationSearchOpt,
+    max_passes: Optional[int] = MaxPassesOpt,
     as_json: bool = typer.Option(False, "--json", help="Print a JSON result instead of the matrix."),
     refine: str = RefineOpt,
 ) -> None:
@@ -170,7 +174,7 @@ def register(
     refine_to = _refine(refine)
     net = _model(weights, config, model, device)
     result = run_register(src, ref, net, scale=scale, estimator=estimator, device=device, refine=refine_to,
-                          rotation_search=rotation_search)
+                          rotation_search=rotation_search, max_passes=max_passes)
     if output is not None:
         _write_transform(output, result)
     if picture is not None:
@@ -404,6 +408,7 @@ def register_many(
     scale: float = ScaleOpt,
     refine: str = RefineOpt,
     rotation_search: Optional[str] = RotationSearchOpt,
+    max_passes: Optional[int] = MaxPassesOpt,
 ) -> None:
     """Register many pairs with one model, one JSON line per pair; rerun to resume after an interruption.
 
@@ -424,7 +429,8 @@ def register_many(
     with _Lock(output):
         results = Results(output)
         done, retried = results.prepare(rows)
-        counts = _run_pairs(rows, results, done, weights, config, model, device, scale, refine_to, rotation_search)
+        counts = _run_pairs(rows, results, done, weights, config, model, device, scale, refine_to, rotation_search,
+                            max_passes)
         if log is not None:
             _write_pairs_log(log, results.records)
     states = _states(results, rows)
@@ -437,7 +443,8 @@ def register_many(
 
 
 def _run_pairs(rows: list[dict], results: Results, done: set, weights, config, model, device,
-               scale: float, refine: str | None = "gicp", rotation_search: str | None = None) -> dict[str, int]:
+               scale: float, refine: str | None = "gicp", rotation_search: str | None = None,
+               max_passes: int | None = None) -> dict[str, int]:
     from tqdm import tqdm
 
     counts = dict(ok=0, failed=0, errors=0, skipped=0)
@@ -457,7 +464,7 @@ def _run_pairs(rows: list[dict], results: Results, done: set, weights, config, m
     for row in tqdm(todo, desc="pairs", unit="pair", file=sys.stderr, disable=None):
         try:
             result = run_register(row["src"], row["ref"], net, scale=scale, device=device, refine=refine,
-                                  rotation_search=rotation_search)
+                                  rotation_search=rotation_search, max_passes=max_passes)
             rec = {"ref": row["ref"], "src": row["src"], **result.to_dict()}
             counts["ok" if result.success else "failed"] += 1
         except HybridPointError as exc:

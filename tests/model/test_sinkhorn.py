@@ -66,12 +66,14 @@ def test_kernel_is_exp_bit_for_bit(dtype):
     """The kernel skips exp's slow path on the masked (-inf) entries and gives exp's bits everywhere, underflow
     (subnormals, 0) and nan included."""
     g = torch.Generator().manual_seed(4)
-    x = torch.cat([torch.tensor([-1e12, -800.0, -745.0, -708.0, -103.0, -87.5, -87.0, 0.0, float("nan")]),
-                   -torch.rand(1000, generator=g) * 800.0]).to(dtype)
-    masked = torch.rand(len(x), generator=g) < 0.8
-    masked[:9] = False
+    special = torch.tensor([-1e12, -800.0, -745.0, -708.0, -103.0, -87.5, -87.0, 0.0, float("nan")])
+    x = (-torch.rand(3, 40, 30, generator=g) * 800.0).to(dtype)
+    x[0, 0, :9] = special.to(dtype)
+    pad_rows, pad_cols = torch.rand(3, 40, generator=g) < 0.4, torch.rand(3, 30, generator=g) < 0.4
+    pad_rows[0, 0], pad_cols[0, :9] = False, False
+    masked = pad_rows.unsqueeze(2) | pad_cols.unsqueeze(1)
     x = x.masked_fill(masked, -float("inf"))
-    kernel = _kernel(_finite(x), (~masked).to(dtype))
+    kernel = _kernel(_finite(x), (~pad_rows).to(dtype).unsqueeze(2), (~pad_cols).to(dtype).unsqueeze(1))
     plain = torch.exp(x)
     assert torch.equal(kernel.isnan(), plain.isnan()) and bool(kernel.isnan().any())
     assert torch.equal(kernel.nan_to_num(), plain.nan_to_num())

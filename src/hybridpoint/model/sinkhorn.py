@@ -24,13 +24,14 @@ def _log_spread(b: torch.Tensor, previous: torch.Tensor) -> torch.Tensor:
     return ratio.masked_fill(~valid, -torch.inf).amax(1) - ratio.masked_fill(~valid, torch.inf).amin(1)
 
 
-def _kernel(finite: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-    """``exp(shifted)`` of the (B, N, M) shifted scores, which are -inf where ``valid`` (B, N, M, 0 or 1) is 0,
-    given ``finite = _finite(shifted)``.
+def _kernel(finite: torch.Tensor, valid_rows: torch.Tensor, valid_cols: torch.Tensor) -> torch.Tensor:
+    """``exp(shifted)`` of the (B, N, M) shifted scores, which are -inf outside the valid rows and columns
+    (``valid_rows`` (B, N, 1), ``valid_cols`` (B, 1, M), 0 or 1), given ``finite = _finite(shifted)``.
 
     On CPUs torch's exp takes a slow path for inputs whose result underflows, -inf included: 10-40x a normal exp,
-    and most of a patch's entries are masked. They get exp(0) instead and are then zeroed: the same bits."""
-    return torch.exp(finite).mul_(valid)
+    and most of a patch's entries are masked. They get exp(0) instead and are then zeroed (two broadcast
+    products, cheaper than a (B, N, M) mask): the same bits."""
+    return torch.exp(finite).mul_(valid_rows).mul_(valid_cols)
 
 
 def _finite(x: torch.Tensor) -> torch.Tensor:
@@ -63,7 +64,6 @@ class LearnableLogOptimalTransport(nn.Module):
         pad_mask = pad_rows.unsqueeze(2) | pad_cols.unsqueeze(1)
         alpha = self.alpha.to(scores.dtype)
         padded = torch.cat([torch.cat([scores, alpha.expand(b, n, 1)], -1), alpha.expand(b, 1, m + 1)], 1)
-        padded = padded.masked_fill(pad_mask, -_INF)
 
         num_rows = row_masks.to(scores.dtype).sum(1)
         num_cols = col_masks.to(scores.dtype).sum(1)
@@ -75,10 +75,10 @@ class LearnableLogOptimalTransport(nn.Module):
 
         if fast is None:
             fast = not (torch.is_grad_enabled() and (scores.requires_grad or self.alpha.requires_grad))
-        if fast:
-            out = self._exp_domain(padded, log_mu, log_nu, pad_mask)
+        if fast:  # masks the scores itself (with -inf)
+            out = self._exp_domain(padded, log_mu, log_nu, pad_rows, pad_cols, pad_mask)
         else:
-            out = self._log_domain(padded, log_mu, log_nu)
+            out = self._log_domain(padded.masked_fill(pad_mask, -_INF), log_mu, log_nu)
         return out - norm[:, None, None]
 
     def _log_domain(self, scores, log_mu, log_nu):
@@ -88,7 +88,7 @@ class LearnableLogOptimalTransport(nn.Module):
             v = log_nu - torch.logsumexp(scores + u.unsqueeze(2), dim=1)
         return scores + u.unsqueeze(2) + v.unsqueeze(1)
 
-    def _exp_domain(self, scores, log_mu, log_nu, pad_mask):
+    def _exp_domain(self, scores, log_mu, log_nu, pad_rows, pad_cols, pad_mask):
         # Shift every row by its max r_i, then every column by its max c_j: all entries of exp(S - r - c) are
         # <= 1 and every valid row and column holds a 1, so no row sum underflows whatever the score range.
         # The scaling vectors absorb the shifts; the output S + log a + log b is unchanged.
@@ -105,7 +105,8 @@ class LearnableLogOptimalTransport(nn.Module):
         low = finite.amin()
         dtype = torch.float32 if float(low) > -80.0 else torch.float64
         shifted = shifted.to(dtype)
-        kernel = _kernel(finite.to(dtype), (~pad_mask).to(dtype))  # masked entries: 0
+        kernel = _kernel(finite.to(dtype), (~pad_rows).to(dtype).unsqueeze(2),
+                         (~pad_cols).to(dtype).unsqueeze(1))  # masked entries: 0
         kernel_t = kernel.transpose(1, 2).contiguous()
         mu, nu = torch.exp(log_mu.to(dtype)), torch.exp(log_nu.to(dtype))
         # Products of a tiny scaling and a tiny kernel entry underflow to subnormals, which are ~20x slower on x86

@@ -45,7 +45,7 @@ MAX_PASSES = 48  # network passes a search may run (the first one included)
 # The same when the clouds' plane frames give precise seeds. Chosen on synthetic rooms: every one of 50 held-out
 # pairs (seed 9000, turned 0-180°) was right and flagged within 12 passes, none of 12 negatives flagged at any
 # budget from 8 to 48, and the answers on 9 low-overlap rooms (10-30 %, seed 9300) the same at every budget from 16
-# to 48 (/work-free: benchmarks/bench_search_budget.py prints these).
+# to 48 (right on none; benchmarks/bench_search_budget.py prints these).
 PLANE_MAX_PASSES = 24
 RANKED_YAW_SEEDS = 4  # yaw search: the best-overlapping turns tried before the 45° steps
 
