@@ -56,7 +56,17 @@ def test_missing_cuda_device_is_one_line(hostile):
 
 
 @pytest.mark.parametrize("value", ["0", "-2", "many"])
-def test_bad_max_passes_is_a_usage_error(hostile, value):
-    """Refused by the option parser before any work, as every malformed option value is: exit 2, no traceback."""
+def test_bad_max_passes_is_one_line(hostile, value):
     proc = run("register", hostile / "src.ply", hostile / "ref.ply", "--max-passes", value, "--device", "cpu")
-    assert proc.returncode == 2 and "--max-passes" in proc.stderr and "Traceback" not in proc.stderr
+    assert_one_line_error(proc, "--max-passes", "register --help")
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["regster"], "No such command 'regster'"),
+    (["register"], "Missing argument"),
+    (["register", "a.ply", "b.ply", "--bogus"], "No such option: --bogus"),
+    (["register", "a.ply", "b.ply", "--scale", "big"], "--scale"),
+])
+def test_usage_errors_are_one_line(args, needle):
+    """What the option parser refuses (click's framed usage block by default) is one line too, exit 2."""
+    assert_one_line_error(run(*args), needle)

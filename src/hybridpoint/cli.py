@@ -823,10 +823,24 @@ def main(argv: list[str] | None = None) -> None:
     # A short-lived process: keep freed buffers for reuse (~15 % faster on small machines), as register() does.
     tune_allocator_unless_opted_out()
     try:
-        app(args=argv)  # standalone: usage errors print a message and exit 2, typer.Exit gives its code
+        # Not standalone, so that a usage error (a malformed option value, an unknown option or command) is one
+        # line here rather than click's framed usage block; typer.Exit's code comes back as the return value.
+        code = app(args=argv, standalone_mode=False)
     except HybridPointError as exc:
         typer.echo(f"hybridpoint: error: {exc}", err=True)
         sys.exit(2)
+    except typer.Abort:
+        typer.echo("hybridpoint: aborted", err=True)
+        sys.exit(1)
+    except Exception as exc:
+        # click's exceptions (typer vendors its own click from 0.2x on, so matched by their interface)
+        if not (hasattr(exc, "format_message") and isinstance(getattr(exc, "exit_code", None), int)):
+            raise
+        ctx = getattr(exc, "ctx", None)
+        hint = f" (see: {ctx.command_path} --help)" if ctx is not None and exc.exit_code == 2 else ""
+        typer.echo(f"hybridpoint: error: {exc.format_message()}{hint}", err=True)
+        sys.exit(exc.exit_code)
+    sys.exit(code if isinstance(code, int) else 0)
 
 
 if __name__ == "__main__":
