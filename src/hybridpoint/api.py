@@ -365,7 +365,7 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
         rotation_search: ``"auto"``: when the first pass is not decisive (confidence < 0.9), register turned
             copies of the source (by each pass's own estimate, then by seed rotations;
             :mod:`.registration.rotation_search`) until one succeeds, check that success against its rivals, and
-            keep the most confident result; ``"on"``: run the whole search plan (at most 48 passes); ``"off"`` /
+            keep the most confident result; ``"on"``: run the whole search plan (at most ``max_passes``); ``"off"`` /
             False: the paper's single pass (the reference's computation exactly). Either way, when the first pass
             fails and one cloud on its own is degenerate (a plane, a line, a sphere), the result is a failure that
             says so, without a search. None (default):
