@@ -32,14 +32,20 @@ def test_tune_allocator_without_mallopt(monkeypatch):
     assert runtime.tune_allocator() is False
 
 
-@pytest.mark.parametrize("setting, tuned", [(None, True), ("1", True), ("0", False), ("off", False)])
-def test_register_tunes_the_allocator_unless_opted_out(monkeypatch, tiny_model, setting, tuned):
-    calls = []
+def _spy_on_tuning(monkeypatch, setting: str | None) -> list:
+    """``$HYBRIDPOINT_TUNE_ALLOCATOR`` set to ``setting`` (None: unset); the list records each tune_allocator call."""
+    calls: list = []
     monkeypatch.setattr(runtime, "tune_allocator", lambda: calls.append(1) or True)
     if setting is None:
         monkeypatch.delenv(runtime.OPT_OUT, raising=False)
     else:
         monkeypatch.setenv(runtime.OPT_OUT, setting)
+    return calls
+
+
+@pytest.mark.parametrize("setting, tuned", [(None, True), ("1", True), ("0", False), ("off", False)])
+def test_register_tunes_the_allocator_unless_opted_out(monkeypatch, tiny_model, setting, tuned):
+    calls = _spy_on_tuning(monkeypatch, setting)
     src, ref, _ = room_pair(0)
     hybridpoint.register(src, ref, tiny_model, rotation_search=False)
     assert bool(calls) is tuned
@@ -49,12 +55,7 @@ def test_register_tunes_the_allocator_unless_opted_out(monkeypatch, tiny_model, 
 def test_the_cli_tunes_the_allocator_unless_opted_out(monkeypatch, setting, tuned):
     from hybridpoint import cli
 
-    calls = []
-    monkeypatch.setattr(runtime, "tune_allocator", lambda: calls.append(1) or True)
-    if setting is None:
-        monkeypatch.delenv(runtime.OPT_OUT, raising=False)
-    else:
-        monkeypatch.setenv(runtime.OPT_OUT, setting)
+    calls = _spy_on_tuning(monkeypatch, setting)
     with pytest.raises(SystemExit) as exit_info:
         cli.main(["--help"])
     assert exit_info.value.code == 0

@@ -326,7 +326,8 @@ def _check_scale_value(scale: Any) -> None:
         raise ConfigError(f"scale must be a finite number > 0 (e.g. 0.001 for millimetres), got {scale}")
 
 
-def _check_register_options(scale: Any, voxelize: Any, num_correspondences: Any, memory_limit: Any) -> None:
+def _check_register_options(scale: Any, voxelize: Any, num_correspondences: Any, memory_limit: Any,
+                            max_passes: Any = None) -> None:
     """ConfigError (one line) for option values ``register`` cannot honour."""
     from .data.memory import parse_memory
 
@@ -335,10 +336,9 @@ def _check_register_options(scale: Any, voxelize: Any, num_correspondences: Any,
         parse_memory(memory_limit)
     if not (isinstance(voxelize, (bool, np.bool_)) or (isinstance(voxelize, str) and voxelize == "auto")):
         raise ConfigError(f"voxelize must be True, False or 'auto', got {voxelize!r}")
-    if num_correspondences is not None and (
-            isinstance(num_correspondences, bool) or not isinstance(num_correspondences, (int, np.integer))
-            or num_correspondences < 1):
-        raise ConfigError(f"num_correspondences must be a positive integer or None, got {num_correspondences!r}")
+    for name, value in (("num_correspondences", num_correspondences), ("max_passes", max_passes)):
+        if value is not None and (isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1):
+            raise ConfigError(f"{name} must be a positive integer or None, got {value!r}")
 
 
 def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: str | torch.device | None = None,
@@ -396,10 +396,7 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
     from .registration.confidence import Assessor, found_by_search
     from .registration import rotation_search as rs
 
-    _check_register_options(scale, voxelize, num_correspondences, memory_limit)
-    if max_passes is not None and (isinstance(max_passes, bool) or not isinstance(max_passes, (int, np.integer))
-                                   or max_passes < 1):
-        raise ConfigError(f"max_passes must be a positive integer or None, got {max_passes!r}")
+    _check_register_options(scale, voxelize, num_correspondences, memory_limit, max_passes)
     tune_allocator_unless_opted_out()
     mode = rs.normalize_mode(os.environ.get("HYBRIDPOINT_ROTATION_SEARCH", "auto") if rotation_search is None
                              else rotation_search)
