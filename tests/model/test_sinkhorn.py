@@ -77,3 +77,36 @@ def test_kernel_is_exp_bit_for_bit(dtype):
     plain = torch.exp(x)
     assert torch.equal(kernel.isnan(), plain.isnan()) and bool(kernel.isnan().any())
     assert torch.equal(kernel.nan_to_num(), plain.nan_to_num())
+
+
+def prefix_patches(seed: int, b: int = 30, n: int = 24, m: int = 20):
+    """Patches whose valid points come first, as the k-nearest patches are; the longest shorter than n and m."""
+    g = torch.Generator().manual_seed(seed)
+    scores = torch.randn(b, n, m, generator=g) * 3.0
+    rows = torch.arange(n) < torch.randint(1, n - 3, (b, 1), generator=g)
+    cols = torch.arange(m) < torch.randint(1, m - 2, (b, 1), generator=g)
+    return scores, rows, cols
+
+
+@pytest.mark.parametrize("iterations", [100, 9])
+def test_trimmed_patches_give_the_full_result(iterations, monkeypatch):
+    """On patches whose valid points lead, the fast path iterates on the leading rows and columns only; the result
+    (dustbins included) is the full-size one up to float32 round-off and the masked entries are the same bits."""
+    ot = LearnableLogOptimalTransport(iterations)
+    scores, rows, cols = prefix_patches(3)
+    with torch.no_grad():
+        assert ot._trimmed(scores, rows, cols) is not None
+        trimmed = ot(scores, rows, cols, fast=True)
+        slow = ot(scores, rows, cols, fast=False)
+        monkeypatch.setattr(LearnableLogOptimalTransport, "_trimmed", lambda self, *args: None)
+        full = ot(scores, rows, cols, fast=True)
+    assert trimmed.shape == full.shape == (30, 25, 21)
+    valid = full > -1e9
+    assert torch.equal(valid, trimmed > -1e9) and torch.equal(trimmed[~valid], full[~valid])
+    torch.testing.assert_close(trimmed[valid], full[valid], rtol=0, atol=1e-5)
+    assert torch.allclose(trimmed[valid], slow[valid], rtol=1e-4, atol=2e-4)
+
+
+def test_scattered_masks_are_not_trimmed():
+    scores, rows, cols = random_patches(5)
+    assert LearnableLogOptimalTransport(10)._trimmed(scores, rows, cols) is None

@@ -56,6 +56,10 @@ class LearnableLogOptimalTransport(nn.Module):
             (B, N+1, M+1) log assignment with the dustbin row and column, ``+ log(N_valid + M_valid)`` as the
             reference returns it; masked entries are about -1e12.
         """
+        if fast is None:
+            fast = not (torch.is_grad_enabled() and (scores.requires_grad or self.alpha.requires_grad))
+        if fast and (trimmed := self._trimmed(scores, row_masks, col_masks)) is not None:
+            return trimmed
         b, n, m = scores.shape
         pad_rows = torch.zeros(b, n + 1, dtype=torch.bool, device=scores.device)
         pad_cols = torch.zeros(b, m + 1, dtype=torch.bool, device=scores.device)
@@ -73,13 +77,37 @@ class LearnableLogOptimalTransport(nn.Module):
         log_mu = log_mu.masked_fill(pad_rows, -_INF)
         log_nu = log_nu.masked_fill(pad_cols, -_INF)
 
-        if fast is None:
-            fast = not (torch.is_grad_enabled() and (scores.requires_grad or self.alpha.requires_grad))
         if fast:  # masks the scores itself (with -inf)
             out = self._exp_domain(padded, log_mu, log_nu, pad_rows, pad_cols, pad_mask)
         else:
             out = self._log_domain(padded.masked_fill(pad_mask, -_INF), log_mu, log_nu)
         return out - norm[:, None, None]
+
+    def _trimmed(self, scores: torch.Tensor, row_masks: torch.Tensor,
+                 col_masks: torch.Tensor) -> torch.Tensor | None:
+        """The exponential-domain result computed on the leading ``R`` rows and ``C`` columns only, when every
+        patch's valid points come first (as the k-nearest patches do) and the longest holds ``R`` < N rows or
+        ``C`` < M columns; None otherwise. A masked row or column has a zero marginal and a zero kernel, so it
+        adds exact zeros to every product: the iterates of the valid entries are those of the full matrices,
+        for a fraction of the work (patches are ~40 % valid on 3DLoMatch pairs, the longest ~75 %)."""
+        b, n, m = scores.shape
+        num_rows, num_cols = row_masks.sum(1), col_masks.sum(1)  # (B,)
+        r, c = int(num_rows.max()) if b else 0, int(num_cols.max()) if b else 0
+        if (r == n and c == m) or r == 0 or c == 0:
+            return None
+        prefix_rows = torch.arange(n, device=scores.device) < num_rows[:, None]
+        prefix_cols = torch.arange(m, device=scores.device) < num_cols[:, None]
+        if not (torch.equal(prefix_rows, row_masks) and torch.equal(prefix_cols, col_masks)):
+            return None
+        inner = self.forward(scores[:, :r, :c], row_masks[:, :r], col_masks[:, :c], fast=True)  # (B, r+1, c+1)
+        # The masked entries as the full computation leaves them: -1e12 less the normalisation.
+        norm = -torch.log(num_rows.to(scores.dtype) + num_cols.to(scores.dtype))  # (B,)
+        out = scores.new_full((b, n + 1, m + 1), -_INF) - norm[:, None, None]  # (B, N+1, M+1)
+        out[:, :r, :c] = inner[:, :r, :c]
+        out[:, :r, m] = inner[:, :r, c]  # the dustbin column
+        out[:, n, :c] = inner[:, r, :c]  # the dustbin row
+        out[:, n, m] = inner[:, r, c]
+        return out
 
     def _log_domain(self, scores, log_mu, log_nu):
         u, v = torch.zeros_like(log_mu), torch.zeros_like(log_nu)

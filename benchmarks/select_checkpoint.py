@@ -1,0 +1,133 @@
+"""Choose among a training run's checkpoints on synthetic pairs only: each one registers the same held-out pairs
+turned by known rotations, in one pass (``--mode off``, the model alone) or with the default search (``auto``).
+
+The pairs come from a selection seed of their own (indoor 9600, overlap 0.3-1.0; outdoor 9500), never trained
+on and apart from the benchmarks' sets; indoors the source turns about a random axis per pair, outdoors about
+the vertical (up or down at random). Per checkpoint and angle it prints how many were right (indoor RMSE
+< 0.2 m, outdoor RRE < 5° and RTE < 2 m), how many of those were flagged successful, how many wrong ones were
+flagged, the median confidence, passes per pair and seconds per pair.
+
+Usage: python benchmarks/select_checkpoint.py --kind indoor shipped runs/indoor-180/snapshots/*.safetensors
+       [--mode off|auto] [--pairs 8] [--angles 0 45 90 135 180] [--log runs/select_indoor.jsonl]
+``shipped`` stands for the model inside the package. With ``--log``, one JSON line per case (appended; cases
+already there are not run again).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_rotation import SUCCESS, axis_angle, turn_source  # noqa: E402
+
+SELECTION_SEED = {"indoor": 9600, "outdoor": 9500}
+PRESET = {"indoor": "indoor-small", "outdoor": "outdoor-small"}
+
+
+def selection_pairs(kind: str, num: int, cache: Path) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """(src, ref, T_gt) float64 of the first ``num`` selection pairs of ``kind``."""
+    from hybridpoint.data.synthetic.dataset import SyntheticPairDataset
+    from hybridpoint.training.shipped import HELD_OUT_OVERLAP, generator_config
+
+    seed = SELECTION_SEED[kind]
+    overlap = HELD_OUT_OVERLAP if kind == "indoor" else None
+    kwargs = {"overlap_range": overlap} if overlap else {}
+    ds = SyntheticPairDataset(kind, num, seed=seed, cache_dir=cache / f"{kind}_select_{seed}",
+                              config=generator_config(kind), **kwargs)
+    return [(ds[i]["src_points"].astype(np.float64), ds[i]["ref_points"].astype(np.float64),
+             np.asarray(ds[i]["transform"], np.float64)) for i in range(len(ds))]
+
+
+def axes(kind: str, num: int) -> list[np.ndarray]:
+    """One unit rotation axis per pair (seeded): random indoors, up or down outdoors."""
+    rng = np.random.default_rng(SELECTION_SEED[kind])
+    out = []
+    for _ in range(num):
+        v = np.array([0.0, 0.0, rng.choice([-1.0, 1.0])]) if kind == "outdoor" else rng.normal(size=3)
+        out.append(v / np.linalg.norm(v))
+    return out
+
+
+def load(kind: str, spec: str):
+    import hybridpoint
+    from hybridpoint.api import shipped_model
+
+    return shipped_model(kind) if spec == "shipped" else hybridpoint.load_model(weights=spec, config=PRESET[kind])
+
+
+def run(args) -> list[dict]:
+    import hybridpoint
+
+    pairs = selection_pairs(args.kind, args.pairs, Path(args.cache))
+    pair_axes = axes(args.kind, args.pairs)
+    success = SUCCESS["synthetic-" + args.kind]
+    log = Path(args.log) if args.log else None
+    records = [json.loads(line) for line in log.read_text().splitlines() if line.strip()] if log and log.exists() \
+        else []
+    done = {(r["checkpoint"], r["mode"], r["index"], r["angle"]) for r in records}
+    for spec in args.checkpoints:
+        model = load(args.kind, spec)
+        for i, ((src, ref, T_gt), axis) in enumerate(zip(pairs, pair_axes)):
+            for angle in args.angles:
+                if (spec, args.mode, i, angle) in done:
+                    continue
+                turned, T = turn_source(src, T_gt, axis, float(angle))
+                t0 = time.perf_counter()
+                r = hybridpoint.register(turned, ref, model, rotation_search=args.mode)
+                rec = {"checkpoint": spec, "mode": args.mode, "index": i, "angle": angle,
+                       "right": bool(success(T, r.transformation, turned)), "flag": bool(r.success),
+                       "confidence": float(r.confidence), "passes": len(r.search_log or [None]),
+                       "seconds": time.perf_counter() - t0}
+                records.append(rec)
+                if log:
+                    with open(log, "a") as f:
+                        f.write(json.dumps(rec) + "\n")
+    return records
+
+
+def table(records: list[dict], checkpoints: list[str], mode: str, angles: list[float]) -> None:
+    print(f"{'checkpoint':44s} {'mode':4s} {'angle':>5s} {'right':>7s} {'flagged':>7s} {'wrong-flag':>10s} "
+          f"{'conf':>5s} {'passes':>6s} {'s/pair':>6s}")
+    for spec in checkpoints:
+        totals = np.zeros(4)
+        for angle in angles:
+            rows = [r for r in records if r["checkpoint"] == spec and r["mode"] == mode and r["angle"] == angle]
+            if not rows:
+                continue
+            right = sum(r["right"] for r in rows)
+            ok = sum(r["right"] and r["flag"] for r in rows)
+            wrong = sum(r["flag"] and not r["right"] for r in rows)
+            totals += (right, ok, wrong, len(rows))
+            print(f"{spec[-44:]:44s} {mode:4s} {angle:4.0f}° {right:3d}/{len(rows):<3d} {ok:7d} {wrong:10d} "
+                  f"{np.median([r['confidence'] for r in rows]):5.2f} {np.mean([r['passes'] for r in rows]):6.1f} "
+                  f"{np.mean([r['seconds'] for r in rows]):6.1f}")
+        print(f"{spec[-44:]:44s} {mode:4s} {'all':>5s} {int(totals[0]):3d}/{int(totals[3]):<3d} {int(totals[1]):7d} "
+              f"{int(totals[2]):10d}")
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("checkpoints", nargs="+", help="weights files (safetensors), or 'shipped'")
+    p.add_argument("--kind", choices=["indoor", "outdoor"], required=True)
+    p.add_argument("--mode", choices=["off", "auto"], default="off", help="rotation search (default off)")
+    p.add_argument("--pairs", type=int, default=8)
+    p.add_argument("--angles", nargs="*", type=float, default=[0, 45, 90, 135, 180])
+    p.add_argument("--cache", default=str(Path(__file__).resolve().parents[1] / "runs" / "cache"))
+    p.add_argument("--log", default=None, help="per-case JSON lines (appended; done cases skipped)")
+    p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    args = p.parse_args()
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
+    table(run(args), args.checkpoints, args.mode, args.angles)
+
+
+if __name__ == "__main__":
+    main()
