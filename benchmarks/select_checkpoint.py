@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_rotation import SUCCESS, axis_angle, turn_source  # noqa: E402
+from bench_rotation import SUCCESS, turn_source  # noqa: E402
 
 SELECTION_SEED = {"indoor": 9600, "outdoor": 9500}
 PRESET = {"indoor": "indoor-small", "outdoor": "outdoor-small"}

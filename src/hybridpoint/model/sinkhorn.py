@@ -39,6 +39,13 @@ def _finite(x: torch.Tensor) -> torch.Tensor:
     return x.nan_to_num(nan=torch.nan, posinf=torch.inf, neginf=0.0)
 
 
+def _marginal_terms(row_masks: torch.Tensor, col_masks: torch.Tensor,
+                    dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(B,) valid rows, valid columns and the normalisation ``-log(rows + cols)`` of (B, N) / (B, M) masks."""
+    num_rows, num_cols = row_masks.to(dtype).sum(1), col_masks.to(dtype).sum(1)
+    return num_rows, num_cols, -torch.log(num_rows + num_cols)
+
+
 class LearnableLogOptimalTransport(nn.Module):
     def __init__(self, num_iterations: int = 100):
         super().__init__()
@@ -60,6 +67,11 @@ class LearnableLogOptimalTransport(nn.Module):
             fast = not (torch.is_grad_enabled() and (scores.requires_grad or self.alpha.requires_grad))
         if fast and (trimmed := self._trimmed(scores, row_masks, col_masks)) is not None:
             return trimmed
+        return self._solve(scores, row_masks, col_masks, fast)
+
+    def _solve(self, scores: torch.Tensor, row_masks: torch.Tensor, col_masks: torch.Tensor,
+               fast: bool) -> torch.Tensor:
+        """:meth:`forward` on the matrices as given (all N rows and M columns)."""
         b, n, m = scores.shape
         pad_rows = torch.zeros(b, n + 1, dtype=torch.bool, device=scores.device)
         pad_cols = torch.zeros(b, m + 1, dtype=torch.bool, device=scores.device)
@@ -69,9 +81,7 @@ class LearnableLogOptimalTransport(nn.Module):
         alpha = self.alpha.to(scores.dtype)
         padded = torch.cat([torch.cat([scores, alpha.expand(b, n, 1)], -1), alpha.expand(b, 1, m + 1)], 1)
 
-        num_rows = row_masks.to(scores.dtype).sum(1)
-        num_cols = col_masks.to(scores.dtype).sum(1)
-        norm = -torch.log(num_rows + num_cols)  # (B,)
+        num_rows, num_cols, norm = _marginal_terms(row_masks, col_masks, scores.dtype)
         log_mu = torch.cat([norm[:, None].expand(b, n), (torch.log(num_cols) + norm)[:, None]], 1)
         log_nu = torch.cat([norm[:, None].expand(b, m), (torch.log(num_rows) + norm)[:, None]], 1)
         log_mu = log_mu.masked_fill(pad_rows, -_INF)
@@ -99,9 +109,9 @@ class LearnableLogOptimalTransport(nn.Module):
         prefix_cols = torch.arange(m, device=scores.device) < num_cols[:, None]
         if not (torch.equal(prefix_rows, row_masks) and torch.equal(prefix_cols, col_masks)):
             return None
-        inner = self.forward(scores[:, :r, :c], row_masks[:, :r], col_masks[:, :c], fast=True)  # (B, r+1, c+1)
+        inner = self._solve(scores[:, :r, :c], row_masks[:, :r], col_masks[:, :c], fast=True)  # (B, r+1, c+1)
         # The masked entries as the full computation leaves them: -1e12 less the normalisation.
-        norm = -torch.log(num_rows.to(scores.dtype) + num_cols.to(scores.dtype))  # (B,)
+        norm = _marginal_terms(row_masks, col_masks, scores.dtype)[2]  # (B,)
         out = scores.new_full((b, n + 1, m + 1), -_INF) - norm[:, None, None]  # (B, N+1, M+1)
         out[:, :r, :c] = inner[:, :r, :c]
         out[:, :r, m] = inner[:, :r, c]  # the dustbin column
