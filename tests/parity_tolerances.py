@@ -36,8 +36,9 @@ TOLERANCES: dict[str, Tol] = {
                                      "+ 2·γ_400 (row and column sums) = 7.9e-5 relative; atol for exact zeros"),
     "coarse_tie": Tol(1e-5, 0.0, "near-tie width for top-k order/cut: rms round-off of the same score, "
                                  "~(2√256 + 2√400)·u = 4e-6, ×2.5; the median gap between scores is 1e-4"),
-    "sm_eig": Tol(1e-4, 1e-6, "10 power iterations on an M perturbed at ~1e-4 relative (sm_compat below); "
-                              "README §4"),
+    "sm_eig": Tol(1e-4, 1e-6, "10 float32 power iterations against the same in float64 on the same M; M's own "
+                              "difference (sm_compat below) is carried through those float64 iterations, not "
+                              "bounded by this (unconverged, they amplify it: 8e-4 relative seen); README §4"),
     "sm_tie": Tol(1e-5, 0.0, "near-tie width for the SM top-10 % cut on the eigenvector (same size as sm_eig's "
                              "round-off floor, well below its median gap)"),
     "sinkhorn": Tol(2e-4, 0.0, "log-domain, |Δ| <= 2e-4·max(1,|v|): 100 iterations of float32 logsumexp; an "

@@ -154,11 +154,29 @@ def _check_sm(corr: np.ndarray, compat_ref: np.ndarray, eig_ref: np.ndarray, mas
     c = t(corr)
     compat, eig = spectral_matching_scores(c[:, :3], c[:, 3:])
     assert_within(compat.numpy(), compat_ref, sm_compatibility_atol(corr), what=f"{what} compatibility")
-    assert_close(eig, eig_ref, tol="sm_eig", what=f"{what} eigenvector")
+    # Ten power iterations from ones are not converged, so they carry M's small difference into the eigenvector
+    # by a factor that depends on M (8e-4 relative on one KITTI case on an AMD CPU): each side is checked against
+    # the same iterations in float64 on its own M, and the two differ by what those float64 iterations say.
+    ours64, ref64 = _power_iteration(compat.numpy()), _power_iteration(compat_ref)
+    assert_close(eig, ours64, tol="sm_eig", what=f"{what} eigenvector (our iterations)")
+    assert_close(eig_ref, ref64, tol="sm_eig", what=f"{what} eigenvector (the reference's iterations)")
+    tol = TOLERANCES["sm_eig"]
+    carried = np.abs(ours64 - ref64) + 2 * (tol.rtol * np.abs(ref64) + tol.atol)
+    assert_within(eig.numpy(), eig_ref, carried, what=f"{what} eigenvector")
     mask = spectral_matching_mask(c[:, :3], c[:, 3:]).numpy()
     by_eig = lambda m: sorted(np.flatnonzero(m).tolist(), key=lambda i: -eig_ref[i])  # noqa: E731
-    assert_topk_equivalent(by_eig(mask), by_eig(mask_ref), eig_ref, TOLERANCES["sm_tie"].rtol, exact=bitwise,
-                           what=f"{what} mask")
+    assert_topk_equivalent(by_eig(mask), by_eig(mask_ref), eig_ref, TOLERANCES["sm_tie"].rtol, atol=carried,
+                           exact=bitwise, what=f"{what} mask")
+
+
+def _power_iteration(compat: np.ndarray, num_iterations: int = 10) -> np.ndarray:
+    """``spectral_matching_scores``' eigenvector iterations in float64 on a given (n, n) compatibility."""
+    m = np.asarray(compat, np.float64)
+    eig = np.ones(len(m))
+    for _ in range(num_iterations):
+        eig = m @ eig
+        eig = eig / (np.linalg.norm(eig) + 1e-6)
+    return eig
 
 
 def test_coarse_matching(case, bitwise):
