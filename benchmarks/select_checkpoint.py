@@ -9,8 +9,11 @@ flagged, the median confidence, passes per pair and seconds per pair.
 
 Usage: python benchmarks/select_checkpoint.py --kind indoor shipped runs/indoor-180/snapshots/*.safetensors
        [--mode off|auto] [--pairs 8] [--angles 0 45 90 135 180] [--log runs/select_indoor.jsonl]
+       [--overlap 0.1 0.3 --pair-seed 9900]
 ``shipped`` stands for the model inside the package. With ``--log``, one JSON line per case (appended; cases
-already there are not run again).
+already there are not run again; each line names its pair set, so sets may share a log). ``--overlap LO HI``
+(indoor) draws pairs of that overlap instead, of ``--pair-seed`` (default the selection seed): e.g. 0.3-0.6 for
+3DMatch-like and 0.1-0.3 for 3DLoMatch-like pairs.
 """
 
 from __future__ import annotations
@@ -30,15 +33,28 @@ SELECTION_SEED = {"indoor": 9600, "outdoor": 9500}
 PRESET = {"indoor": "indoor-small", "outdoor": "outdoor-small"}
 
 
-def selection_pairs(kind: str, num: int, cache: Path) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    """(src, ref, T_gt) float64 of the first ``num`` selection pairs of ``kind``."""
-    from hybridpoint.data.synthetic.dataset import SyntheticPairDataset
-    from hybridpoint.training.shipped import HELD_OUT_OVERLAP, generator_config
+def pair_set(kind: str, overlap: tuple[float, float] | None = None, seed: int | None = None
+             ) -> tuple[int, tuple[float, float] | None, str]:
+    """(seed, overlap range or None, name) of a selection set: by default the selection seed at the held-out
+    overlap (indoor 0.3-1.0); the name tags log lines and cache folders."""
+    from hybridpoint.training.shipped import HELD_OUT_OVERLAP
 
-    seed = SELECTION_SEED[kind]
-    overlap = HELD_OUT_OVERLAP if kind == "indoor" else None
-    kwargs = {"overlap_range": overlap} if overlap else {}
-    ds = SyntheticPairDataset(kind, num, seed=seed, cache_dir=cache / f"{kind}_select_{seed}",
+    seed = SELECTION_SEED[kind] if seed is None else seed
+    if kind == "indoor" and overlap is None:
+        overlap = HELD_OUT_OVERLAP
+    name = f"{seed}" if overlap is None or tuple(overlap) == HELD_OUT_OVERLAP else f"{seed}_{overlap[0]}_{overlap[1]}"
+    return seed, overlap, name
+
+
+def selection_pairs(kind: str, num: int, cache: Path, overlap: tuple[float, float] | None = None,
+                    seed: int | None = None) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """(src, ref, T_gt) float64 of the first ``num`` pairs of a selection set (:func:`pair_set`)."""
+    from hybridpoint.data.synthetic.dataset import SyntheticPairDataset
+    from hybridpoint.training.shipped import generator_config
+
+    seed, overlap, name = pair_set(kind, overlap, seed)
+    kwargs = {"overlap_range": tuple(overlap)} if overlap else {}
+    ds = SyntheticPairDataset(kind, num, seed=seed, cache_dir=cache / f"{kind}_select_{name}",
                               config=generator_config(kind), **kwargs)
     return [(ds[i]["src_points"].astype(np.float64), ds[i]["ref_points"].astype(np.float64),
              np.asarray(ds[i]["transform"], np.float64)) for i in range(len(ds))]
@@ -64,12 +80,15 @@ def load(kind: str, spec: str):
 def run(args) -> list[dict]:
     import hybridpoint
 
-    pairs = selection_pairs(args.kind, args.pairs, Path(args.cache))
+    pairs = selection_pairs(args.kind, args.pairs, Path(args.cache), args.overlap, args.pair_seed)
+    name = pair_set(args.kind, args.overlap, args.pair_seed)[2]
     pair_axes = axes(args.kind, args.pairs)
     success = SUCCESS["synthetic-" + args.kind]
     log = Path(args.log) if args.log else None
     records = [json.loads(line) for line in log.read_text().splitlines() if line.strip()] if log and log.exists() \
         else []
+    default = pair_set(args.kind)[2]
+    records = [r for r in records if r.get("pairs", default) == name]
     done = {(r["checkpoint"], r["mode"], r["index"], r["angle"]) for r in records}
     for spec in args.checkpoints:
         model = load(args.kind, spec)
@@ -80,7 +99,7 @@ def run(args) -> list[dict]:
                 turned, T = turn_source(src, T_gt, axis, float(angle))
                 t0 = time.perf_counter()
                 r = hybridpoint.register(turned, ref, model, rotation_search=args.mode)
-                rec = {"checkpoint": spec, "mode": args.mode, "index": i, "angle": angle,
+                rec = {"checkpoint": spec, "mode": args.mode, "pairs": name, "index": i, "angle": angle,
                        "right": bool(success(T, r.transformation, turned)), "flag": bool(r.success),
                        "confidence": float(r.confidence), "passes": len(r.search_log or [None]),
                        "seconds": time.perf_counter() - t0}
@@ -118,10 +137,15 @@ def main() -> None:
     p.add_argument("--mode", choices=["off", "auto"], default="off", help="rotation search (default off)")
     p.add_argument("--pairs", type=int, default=8)
     p.add_argument("--angles", nargs="*", type=float, default=[0, 45, 90, 135, 180])
+    p.add_argument("--overlap", nargs=2, type=float, metavar=("LO", "HI"), default=None,
+                   help="indoor pairs of this overlap (default the held-out range, 0.3-1.0)")
+    p.add_argument("--pair-seed", type=int, default=None, help="seed of the pairs (default the selection seed)")
     p.add_argument("--cache", default=str(Path(__file__).resolve().parents[1] / "runs" / "cache"))
     p.add_argument("--log", default=None, help="per-case JSON lines (appended; done cases skipped)")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     args = p.parse_args()
+    if args.overlap is not None and (args.kind != "indoor" or not 0.0 <= args.overlap[0] < args.overlap[1] <= 1.0):
+        p.error("--overlap LO HI takes indoor pairs and 0 <= LO < HI <= 1")
     if args.threads:
         import torch
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import argparse
+import json
 import sys
 from pathlib import Path
 
@@ -32,3 +34,38 @@ def test_table_counts_right_flagged_and_wrongly_flagged(capsys):
     S.table(rows, ["a"], "off", [90.0])
     line = next(x for x in capsys.readouterr().out.splitlines() if "90°" in x).split()
     assert line[3:6] == ["2/4", "1", "1"]
+
+
+def test_pair_sets_are_named_apart_and_the_default_keeps_its_name():
+    from hybridpoint.training.shipped import HELD_OUT_OVERLAP
+
+    assert S.pair_set("indoor") == (9600, HELD_OUT_OVERLAP, "9600")
+    assert S.pair_set("indoor", HELD_OUT_OVERLAP) == S.pair_set("indoor")
+    assert S.pair_set("indoor", (0.1, 0.3), 9900) == (9900, (0.1, 0.3), "9900_0.1_0.3")
+    assert S.pair_set("outdoor") == (9500, None, "9500")
+
+
+def test_log_lines_of_another_pair_set_are_not_taken_as_done(tmp_path, monkeypatch):
+    log = tmp_path / "select.jsonl"
+    line = {"checkpoint": "shipped", "mode": "off", "index": 0, "angle": 0.0, "right": True, "flag": True,
+            "confidence": 0.9, "passes": 1, "seconds": 1.0}
+    log.write_text(json.dumps(line) + "\n" + json.dumps({**line, "pairs": "9900_0.1_0.3", "right": False}) + "\n")
+    monkeypatch.setattr(S, "selection_pairs", lambda *a, **k: [])
+    args = argparse.Namespace(kind="indoor", pairs=0, cache=str(tmp_path), overlap=None, pair_seed=None,
+                              log=str(log), checkpoints=[], mode="off", angles=[0.0])
+    assert [r["right"] for r in S.run(args)] == [True]
+    args.overlap, args.pair_seed = (0.1, 0.3), 9900
+    assert [r["right"] for r in S.run(args)] == [False]
+
+
+def test_overlap_is_refused_outdoors_and_out_of_range(monkeypatch, capsys):
+    for argv in (["shipped", "--kind", "outdoor", "--overlap", "0.1", "0.3"],
+                 ["shipped", "--kind", "indoor", "--overlap", "0.5", "0.3"]):
+        monkeypatch.setattr(sys, "argv", ["select_checkpoint.py", *argv])
+        try:
+            S.main()
+        except SystemExit as exc:
+            assert exc.code == 2
+        else:
+            raise AssertionError("accepted " + " ".join(argv))
+        assert "--overlap" in capsys.readouterr().err
