@@ -19,6 +19,7 @@ import torch
 from hybridpoint.config import get_config
 from hybridpoint.model.matching import (
     dual_classes_matching,
+    leading_eigenvector,
     spectral_matching_mask,
     spectral_matching_scores,
     superpoint_matching,
@@ -169,14 +170,9 @@ def _check_sm(corr: np.ndarray, compat_ref: np.ndarray, eig_ref: np.ndarray, mas
                            exact=bitwise, what=f"{what} mask")
 
 
-def _power_iteration(compat: np.ndarray, num_iterations: int = 10) -> np.ndarray:
-    """``spectral_matching_scores``' eigenvector iterations in float64 on a given (n, n) compatibility."""
-    m = np.asarray(compat, np.float64)
-    eig = np.ones(len(m))
-    for _ in range(num_iterations):
-        eig = m @ eig
-        eig = eig / (np.linalg.norm(eig) + 1e-6)
-    return eig
+def _power_iteration(compat: np.ndarray) -> np.ndarray:
+    """The eigenvector iterations of ``spectral_matching_scores`` in float64 on a given (n, n) compatibility."""
+    return leading_eigenvector(torch.as_tensor(np.asarray(compat, np.float64))).numpy()
 
 
 def test_coarse_matching(case, bitwise):

@@ -53,11 +53,16 @@ def spectral_matching_scores(src_xyz: torch.Tensor, ref_xyz: torch.Tensor, inlie
     ref_dist = torch.sqrt((ref_xyz[:, None] - ref_xyz[None]).pow(2).sum(-1))  # (n, n)
     compat = torch.clamp(4.5 - (src_dist - ref_dist) ** 2 / (2 * sigma**2), min=0.0)  # (n, n)
     compat.fill_diagonal_(0.0)
+    return compat, leading_eigenvector(compat, num_iterations)
+
+
+def leading_eigenvector(compat: torch.Tensor, num_iterations: int = 10) -> torch.Tensor:
+    """(n,) power iteration on (n, n) ``compat`` from ones, renormalised by ``norm + 1e-6`` (the reference's)."""
     eig = torch.ones_like(compat[:, :1])  # (n, 1)
     for _ in range(num_iterations):
         eig = compat @ eig  # (n, 1)
         eig = eig / (torch.linalg.norm(eig, dim=0, keepdim=True) + 1e-6)
-    return compat, eig[:, 0]
+    return eig[:, 0]
 
 
 def spectral_matching_mask(src_xyz: torch.Tensor, ref_xyz: torch.Tensor, inlier_threshold: float = 0.1,
