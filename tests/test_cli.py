@@ -61,24 +61,27 @@ def test_info_json():
     assert set(data["models"]) == {"indoor", "outdoor"}
 
 
-def test_register_writes_a_log_trajectory(files, tmp_path):
+@pytest.mark.parametrize("name", ["T.log", "T.LOG"])
+def test_register_writes_a_log_trajectory(files, tmp_path, name):
     from hybridpoint.evaluation.logs import read_log
 
     run("register", files / "src.ply", files / "ref.ply", "--weights", files / "tiny.safetensors", "-o",
-        tmp_path / "T.log")
-    (entry,) = read_log(tmp_path / "T.log")
+        tmp_path / name)
+    (entry,) = read_log(tmp_path / name)
     assert (entry.i, entry.j, entry.n) == (0, 1, 2) and entry.transform.shape == (4, 4)
 
 
-def test_register_writes_transform_and_json(files, tmp_path):
-    out = tmp_path / "T.json"
+@pytest.mark.parametrize("name", ["T.json", "T.JSON"])
+def test_register_writes_transform_and_json(files, tmp_path, name):
+    out = tmp_path / name
     proc = run("register", files / "src.ply", files / "ref.ply", "--weights", files / "tiny.safetensors", "-o", out,
                "--json")
     assert proc.returncode in (0, 1), proc.stderr  # random weights may fail their own checks, never crash
     result = json.loads(proc.stdout)
     T = np.array(result["transform"])
     assert T.shape == (4, 4) and np.all(np.isfinite(T))
-    assert json.loads(out.read_text())["transform"] == result["transform"]
+    saved = json.loads(out.read_text())
+    assert saved["transform"] == result["transform"] and saved["confidence"] == result["confidence"]
 
 
 @pytest.mark.parametrize("case,needle", [
@@ -208,6 +211,26 @@ def test_visualize_html_needs_plotly_before_the_work(files, tmp_path):
                               tmp_path / "a.jpg"), ".png")
 
 
+def test_visualize_show_needs_open3d_before_the_work(files, tmp_path):
+    fake = tmp_path / "fake" / "open3d"
+    fake.mkdir(parents=True)
+    (fake / "__init__.py").write_text("raise ImportError('No module named open3d')\n")
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(fake.parent), os.environ.get("PYTHONPATH", "")])}
+    proc = subprocess.run([sys.executable, "-m", "hybridpoint.cli", "visualize", files / "src.ply", files / "ref.ply",
+                           "--weights", files / "tiny.safetensors", "--show", "-o", tmp_path / "v.png"],
+                          capture_output=True, text=True, timeout=300, env=env)
+    assert_one_line_error(proc, "Open3D")
+    assert "correspondences" not in proc.stderr and not (tmp_path / "v.png").exists()  # refused before registering
+
+
+@pytest.mark.parametrize("command", ["register", "inspect"])
+def test_a_shipped_model_name_excludes_weights_and_config(files, command):
+    pair = (files / "src.ply", files / "ref.ply") if command == "register" else (files / "ref.ply",)
+    assert_one_line_error(run(command, *pair, "--model", "indoor", "--config", "kitti"), "--model", "--config")
+    assert_one_line_error(run(command, *pair, "--model", "outdoor", "--weights", files / "tiny.safetensors"),
+                          "--model", "--weights")
+
+
 def test_inspect_chooses_the_model_like_register(files, tmp_path):
     indoor = json.loads(run("inspect", files / "ref.ply", "--json", check_code=0).stdout)
     street = REPO / "samples" / "street_ref.ply"  # a LiDAR scan: register picks the outdoor model
@@ -248,3 +271,23 @@ def test_train_refuses_to_clobber_a_run(train_files, tmp_path):
     assert not (run_dir / "history.jsonl").exists() or not (run_dir / "history.jsonl").read_text().strip()
     assert not (run_dir / "last").exists()  # the old run's checkpoint is gone (a later --resume cannot mix runs)
     assert proc.stderr.strip().splitlines()[-1] == "trained to step 0, no finite loss; no checkpoint written"
+
+
+def test_train_init_threads_and_their_errors(files, train_files, tmp_path):
+    """--init starts from given weights (one Adam step later the weights are still those, not a fresh draw);
+    --init with --resume, a missing --init file and a reversed --pair-distance are one-line errors."""
+    from hybridpoint.model.checkpoint import read_state_dict
+
+    init = tiny_checkpoint(tmp_path / "init.safetensors", seed=5)
+    base = ("train", "-d", "csv", "--root", train_files / "pairs.csv", "-c", train_files / "tiny.json",
+            "--workers", "0", "--max-steps", "1")
+    assert_one_line_error(run(*base, "-o", tmp_path / "a", "--init", tmp_path / "nope.safetensors"), "does not exist")
+    assert_one_line_error(run(*base, "-o", tmp_path / "a", "--init", init, "--resume"), "--init", "--resume")
+    assert_one_line_error(run(*base, "-o", tmp_path / "a", "--pair-distance", "12", "2"), "--pair-distance")
+    run(*base, "-o", tmp_path / "run", "--init", init, "--threads", "1", check_code=0)
+    trained = read_state_dict(tmp_path / "run" / "last" / "model.safetensors")[0]
+    start = read_state_dict(init)[0]
+    fresh = read_state_dict(files / "tiny.safetensors")[0]  # the same config, another seed
+    moved = max(float((trained[k] - start[k]).abs().max()) for k in start if start[k].is_floating_point())
+    apart = max(float((fresh[k] - start[k]).abs().max()) for k in start if start[k].is_floating_point())
+    assert moved < 0.01 < apart, (moved, apart)

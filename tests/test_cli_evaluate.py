@@ -100,3 +100,30 @@ def test_cli_subprocess_user_errors(tmp_path):
     assert lines == ["hybridpoint: error: unknown benchmark 'ModelNet' (choose from: 3DMatch, 3DLoMatch, KITTI)"]
     proc = _cli("--benchmark", "3DMatch", "--data", str(tmp_path / "missing"), "--metadata", str(tmp_path), "-o", str(tmp_path))
     assert proc.returncode == 2 and "data folder does not exist" in proc.stderr
+
+
+@pytest.mark.parametrize("benchmark, expected", [("KITTI", "outdoor"), ("3DLoMatch", "indoor")])
+def test_default_model_fits_the_benchmark(monkeypatch, tmp_path, benchmark, expected):
+    """Without --weights / --config the shipped model made for the benchmark's scans runs (the indoor model on
+    0.3 m LiDAR input would be silently wrong); a given config is left alone."""
+    import hybridpoint.api
+
+    seen = []
+
+    def fake_load_model(weights, config, device):
+        seen.append((weights, config))
+        raise ConfigError("stop here")
+
+    monkeypatch.setattr(hybridpoint.api, "load_model", fake_load_model)
+    for config in (None, "3dmatch"):
+        with pytest.raises(ConfigError, match="stop here"):
+            evaluate_command(benchmark, tmp_path, tmp_path, tmp_path, config=config)
+    assert seen == [(None, expected), (None, "3dmatch")]
+
+
+def test_cli_subprocess_usage_error_is_one_line(tmp_path):
+    proc = _cli("--benchmark", "3DMatch")
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("hybridpoint: error: Missing option '--data'.")
+    assert lines[0].endswith("evaluate --help)")

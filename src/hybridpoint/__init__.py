@@ -1,7 +1,7 @@
 """HybridPoint: point-cloud registration with hybrid point sampling and dual-classes patch matching.
 
     import hybridpoint
-    result = hybridpoint.register("src.ply", "ref.ply")      # the shipped indoor model
+    result = hybridpoint.register("src.ply", "ref.ply")      # the shipped model that fits the clouds' extent
     result.transform   # (4, 4): maps src into ref
     model = hybridpoint.load_model(weights="hybridpoint_3dmatch.pth.tar")   # an official checkpoint
 

@@ -56,7 +56,7 @@ class RegistrationResult:
             each model correspondence point (the same point when the clouds were not voxelised; otherwise the
             model saw voxel centroids and this is the closest original point).
         inlier_mask: (C,) bool, model correspondences within the model's acceptance radius under ``transform``;
-            ``inlier_ratio`` their share (what ``fitness`` meant before 0.2).
+            ``inlier_ratio`` their share (what ``fitness`` meant in earlier development versions).
         ref_nodes / src_nodes: (N, 3) / (M, 3) nodes (salient first, see ``num_salient``).
         node_corr: (P, 2) int64 matched (ref, src) node indices.
         num_salient: (ref, src) number of salient nodes.

@@ -85,6 +85,8 @@ def _check_output(path: Optional[Path], what: str, suffixes: tuple[str, ...]) ->
         _fail(f"{path}: {what} folder {path.parent} does not exist (create it first)")
     if path.exists() and not os.access(path, os.W_OK):
         _fail(f"{path}: {what} is not writable")
+    if not os.access(path.parent, os.W_OK | os.X_OK):  # the atomic write creates its temporary file there
+        _fail(f"{path}: {what} folder {path.parent} is not writable")
 
 
 def _check_plotly() -> None:
@@ -92,6 +94,14 @@ def _check_plotly() -> None:
         import plotly.graph_objects  # noqa: F401
     except ImportError:
         _fail("--html needs plotly, which is not installed: pip install plotly (or hybridpoint[html])")
+
+
+def _check_open3d() -> None:
+    try:
+        import open3d  # noqa: F401
+    except ImportError:
+        _fail("--show needs Open3D, which is not installed: pip install open3d-cpu (or open3d), or use --html / "
+              "--output")
 
 
 def _check_device(device: Optional[str]) -> None:
@@ -124,8 +134,10 @@ def _model(weights, config, model_name, device):
     if model_name is not None:
         if model_name not in ("indoor", "outdoor"):
             _fail(f"unknown model '{model_name}' (use indoor or outdoor)")
-        if weights is None:
-            return shipped_model(model_name, device)
+        if weights is not None or config is not None:  # one of them would be silently dropped
+            _fail(f"--model {model_name} names a shipped model; it cannot be combined with "
+                  f"{'--weights' if weights is not None else '--config'}")
+        return shipped_model(model_name, device)
     if weights is None and config is None:
         return None
     return load_model(weights=weights, config=config, device=device)
@@ -134,13 +146,14 @@ def _model(weights, config, model_name, device):
 def _write_transform(path: Path, result) -> None:
     from .data.io import write_transform
 
-    if path.suffix == ".log":  # a one-pair 3DMatch-style trajectory: fragment 1 (src) into fragment 0 (ref)
+    suffix = path.suffix.lower()
+    if suffix == ".log":  # a one-pair 3DMatch-style trajectory: fragment 1 (src) into fragment 0 (ref)
         from .evaluation.logs import LogEntry, write_log
 
         write_log(path, [LogEntry(0, 1, 2, result.transform)])
         return
     extra = {k: v for k, v in result.to_dict().items() if k not in ("transform", "convention")}
-    write_transform(path, result.transform, extra=extra if path.suffix == ".json" else None)
+    write_transform(path, result.transform, extra=extra if suffix == ".json" else None)
 
 
 @app.command(epilog=EXIT_CODES)
@@ -545,6 +558,8 @@ def visualize(
     _check_output(html, "--html", (".html",))
     if html is not None:
         _check_plotly()
+    if show:
+        _check_open3d()
     _check_device(device)
     from .data.io import as_points, read_transform
 
@@ -591,6 +606,9 @@ def _inspect_config(weights: Optional[Path], config: Optional[str], model_name: 
     from .config import get_config
     from .weights import MODELS
 
+    if model_name is not None and (weights is not None or config is not None):
+        _fail(f"--model {model_name} names a shipped model; it cannot be combined with "
+              f"{'--weights' if weights is not None else '--config'}")
     if weights is not None:
         from .model.checkpoint import load_checkpoint
 
@@ -681,7 +699,10 @@ def evaluate(ctx: typer.Context) -> None:
 
     sub = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
     sub.command("evaluate", epilog=EXIT_CODES)(evaluate_command)
-    sub(args=ctx.args, prog_name=ctx.command_path)
+    # Not standalone either, so that its usage errors reach main() and become one line like every command's.
+    code = sub(args=ctx.args, prog_name=ctx.command_path, standalone_mode=False)
+    if isinstance(code, int) and code:
+        raise typer.Exit(code)
 
 
 @app.command("evaluate-logs", epilog=EXIT_CODES)
@@ -748,6 +769,12 @@ def train(
     checkpoint_every: Optional[int] = typer.Option(None, help="Also checkpoint every N steps."),
     max_steps: Optional[int] = typer.Option(None, help="Stop (with a checkpoint) after N steps."),
     num_pairs: int = typer.Option(2000, help="synthetic-*: number of training pairs."),
+    pair_distance: Optional[tuple[float, float]] = typer.Option(
+        None, "--pair-distance", help="synthetic-outdoor: metres between a pair's two scans, MIN MAX (default 10 "
+        "12; the shipped outdoor model: 2 12)."),
+    init: Optional[Path] = typer.Option(None, "--init", help="Start from these weights (ours or official) with a "
+                                        "fresh optimiser and schedule, e.g. after changing the augmentation."),
+    threads: Optional[int] = typer.Option(None, "--threads", help="Torch intra-op threads."),
     resume: bool = typer.Option(False, "--resume", help="Continue exactly from the last checkpoint."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Start again in a folder that holds a run (its "
                                    "history and checkpoints are deleted)."),
@@ -768,6 +795,12 @@ def train(
     """
     if dataset not in TRAIN_DATASETS:
         _fail(f"unknown dataset '{dataset}' (choose from: {', '.join(TRAIN_DATASETS)})")
+    if init is not None and resume:
+        _fail("--init starts a new run from given weights; --resume continues this one: give one of them")
+    if init is not None and not init.is_file():
+        _fail(f"{init}: --init weights file does not exist")
+    if pair_distance is not None and not 0 <= pair_distance[0] <= pair_distance[1]:
+        _fail(f"--pair-distance {pair_distance[0]} {pair_distance[1]}: give MIN MAX with 0 <= MIN <= MAX")
     _check_run_folder(output, resume, overwrite)
     _check_device(device)
     from .training.launch import main as train_main
@@ -778,9 +811,11 @@ def train(
     for flag, value in (("--config", config), ("--val-metadata", val_metadata), ("--epochs", epochs),
                         ("--batch-size", batch_size), ("--accumulation-steps", accumulation_steps),
                         ("--checkpoint-every", checkpoint_every), ("--max-steps", max_steps), ("--seed", seed),
-                        ("--device", device)):
+                        ("--device", device), ("--init", init), ("--threads", threads)):
         if value is not None:
             argv += [flag, str(value)]
+    if pair_distance is not None:
+        argv += ["--pair-distance", *map(str, pair_distance)]
     argv += ["--resume"] * resume + ["--deterministic"] * deterministic
     train_main(argv)
     steps = read_history(output, "train")

@@ -346,6 +346,14 @@ def _presets() -> dict[str, Config]:
         # in ±180°) and tilted by up to 3° (a LiDAR's mounting, the road's slope).
         train={"augmentation_max_angle": 180.0, "augmentation_axis": "z", "augmentation_tilt": 3.0},
     )
+    # The stages around them: the first, from scratch, without extra rotation (the pairs' own remains), and the
+    # indoor model's continuation with one cloud turned about a random axis by up to 180° (the reference's range).
+    no_turn = {"augmentation_rotation": 0.0, "augmentation_max_angle": None, "augmentation_axis": "any",
+               "augmentation_tilt": 0.0}
+    for kind in ("indoor", "outdoor"):
+        presets[f"{kind}-small-stage1"] = presets[f"{kind}-small"].replace(name=f"{kind}-small-stage1", train=no_turn)
+    presets["indoor-small-180"] = presets["indoor-small"].replace(name="indoor-small-180",
+                                                                  train={"augmentation_max_angle": 180.0})
     return presets
 
 

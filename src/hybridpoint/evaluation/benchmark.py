@@ -464,7 +464,8 @@ def evaluate_command(
     output: Annotated[Path, typer.Option("--output", "-o", help="Results folder (est.log, summary.json, "
                                          "table.md under <output>/<benchmark>/).")],
     weights: Annotated[Optional[Path], typer.Option("--weights", "-w", help="Checkpoint (.pth.tar or "
-                                                    ".safetensors); default: the shipped model.")] = None,
+                                                    ".safetensors); default: the shipped indoor model (outdoor for "
+                                                    "KITTI).")] = None,
     config: Annotated[Optional[str], typer.Option("--config", "-c", help="Preset name or config.json.")] = None,
     device: Annotated[Optional[str], typer.Option("--device", help="cpu, cuda, cuda:1 ...")] = None,
     gt_dir: Annotated[Optional[Path], typer.Option("--gt-dir", help="Official <scene>/gt.log, gt.info folder "
@@ -496,6 +497,8 @@ def evaluate_command(
         device, started = str(ctx.device), ctx.owns_group
     try:
         rank = dist_info()[0]
+        if weights is None and config is None:  # the shipped model made for the benchmark's kind of scan
+            config = "outdoor" if _is_kitti(benchmark) else "indoor"
         model = load_model(weights, config, device)
         summary = evaluate_benchmark(model, benchmark, data, metadata, output, gt_dir=gt_dir,
                                      num_correspondences=num_correspondences, ransac=ransac,
