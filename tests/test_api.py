@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 import torch
@@ -9,8 +11,11 @@ import torch
 import hybridpoint
 from hybridpoint.errors import CheckpointError, ConfigError, FileFormatError, PointCloudError
 from hybridpoint.model.checkpoint import load_checkpoint
-from tests.conftest import PARITY, require
+from hybridpoint.data.io import read_points
+from tests.conftest import PARITY, REPO, require
 from tests.helpers import room_cloud, room_pair, tiny_checkpoint
+
+SAMPLES = REPO / "samples"
 
 
 @pytest.fixture(scope="module")
@@ -119,6 +124,22 @@ def test_millimetre_input_is_explained(tiny_model):
     src, ref, _ = room_pair(0)
     with pytest.raises(PointCloudError, match="millimetres"):
         hybridpoint.register(src * 1000, ref * 1000, tiny_model)
+
+
+def test_centimetres_read_as_metres_fail_fast_with_advice():
+    """The room sample in centimetres spans ~400 "m", so the outdoor model is chosen, and its points are 1.4 "m"
+    apart: without the density check a single pass took 3 minutes (5,600 nodes instead of ~350)."""
+    src, ref = (read_points(SAMPLES / f"room_{n}.ply") for n in ("src", "ref"))
+    started = time.perf_counter()
+    with pytest.raises(PointCloudError) as err:
+        hybridpoint.register((src * 100).astype(np.int32), (ref * 100).astype(np.int32))
+    message = str(err.value)
+    assert "apart" in message and "as centimetres" in message and "--scale 0.01" in message
+    assert "millimetres" not in message and "\n" not in message
+    assert time.perf_counter() - started < 30
+    with pytest.raises(PointCloudError, match="coarser input grid .the outdoor model's is 0.3 m"):
+        street = read_points(SAMPLES / "street_src.ply")
+        hybridpoint.register(street, street, hybridpoint.api.shipped_model("indoor"))
 
 
 def test_disjoint_clouds_never_give_nan(tiny_model):

@@ -118,8 +118,8 @@ def test_cli_missing_default_weights_is_one_line(tmp_path):
 def test_a_street_into_the_indoor_model_is_refused_before_running_out_of_memory(indoor):
     src, ref, _ = sample_pair("street")
     big = np.concatenate([ref + [dx, 0, 0] for dx in (0, 150, 300)])  # ~450 m of street
-    with pytest.raises(PointCloudError, match=r"nodes .*outdoor model"):
-        hybridpoint.register(src, big, indoor)
+    with pytest.raises(PointCloudError, match=r"apart, 10× the model's 0.025 m input grid.*outdoor model"):
+        hybridpoint.register(src, big, indoor)  # the density check refuses it first, before the memory guard
 
 
 @pytest.mark.parametrize("from_path", [False, True])

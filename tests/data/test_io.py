@@ -375,6 +375,7 @@ def test_validate_nan_rows():
     (np.zeros((0, 3)), "empty"),
     ([], "empty"),
     (np.ones((5, 4)), "points[:, :3]"),
+    (np.ones((3, 50)), "points.T"),
     (np.ones(3), "(3,)"),
     (np.ones((2, 3, 3)), "(2, 3, 3)"),
     (np.array([[0.0, 0, 0], [1, 1, 1]]), "at least 3"),

@@ -358,7 +358,11 @@ def validate_points(points: Any, name: str = "points", min_points: int = 3) -> n
     if arr.size == 0:
         raise PointCloudError(f"{name}: is empty (shape {arr.shape}), expected (N, 3) points")
     if arr.ndim != 2 or arr.shape[1] != 3:
-        hint = "; keep the coordinates with points[:, :3]" if arr.ndim == 2 and arr.shape[1] > 3 else ""
+        hint = ""
+        if arr.ndim == 2 and arr.shape[0] == 3 and arr.shape[1] > 3:
+            hint = "; the points look stored as columns: pass points.T"
+        elif arr.ndim == 2 and arr.shape[1] > 3:
+            hint = "; keep the coordinates with points[:, :3]"
         raise PointCloudError(f"{name}: expected shape (N, 3), got {arr.shape}{hint}")
     if arr.shape[0] < min_points:
         raise PointCloudError(f"{name}: has {arr.shape[0]} points, at least {min_points} are needed")
