@@ -10,7 +10,9 @@ flagged, the median confidence, passes per pair and seconds per pair.
 Usage: python benchmarks/select_checkpoint.py --kind indoor shipped runs/indoor-180/snapshots/*.safetensors
        [--mode off|auto] [--pairs 8] [--angles 0 45 90 135 180] [--log runs/select_indoor.jsonl]
        [--overlap 0.1 0.3 --pair-seed 9900]
-``shipped`` stands for the model inside the package. With ``--log``, one JSON line per case (appended; cases
+``shipped`` stands for the model inside the package. ``--negatives K`` also registers K synthetic negative pairs per
+negative case of the kind (``data.synthetic.negatives``, seed ``--negative-seed``, 1 by default, apart from the
+benchmark's 0) with the same mode and counts how many each checkpoint flags successful (should be none). With ``--log``, one JSON line per case (appended; cases
 already there are not run again; each line names its pair set, so sets may share a log). ``--overlap LO HI``
 (indoor) draws pairs of that overlap instead, of ``--pair-seed`` (default the selection seed): e.g. 0.3-0.6 for
 3DMatch-like and 0.1-0.3 for 3DLoMatch-like pairs.
@@ -110,6 +112,48 @@ def run(args) -> list[dict]:
     return records
 
 
+def run_negatives(args) -> list[dict]:
+    """One record per checkpoint and negative pair (``right`` is False: nothing can be right), logged like
+    :func:`run` under the pair-set name ``negatives_<seed>``."""
+    import hybridpoint
+    from hybridpoint.data.synthetic.negatives import INDOOR_CASES, OUTDOOR_CASES, negative_pairs
+
+    if not args.negatives:
+        return []
+    name = f"negatives_{args.negative_seed}"
+    log = Path(args.log) if args.log else None
+    records = [json.loads(line) for line in log.read_text().splitlines() if line.strip()] if log and log.exists() \
+        else []
+    records = [r for r in records if r.get("pairs") == name]
+    done = {(r["checkpoint"], r["mode"], r["index"]) for r in records}
+    count = args.negatives * len(INDOOR_CASES if args.kind == "indoor" else OUTDOOR_CASES)
+    pairs = list(negative_pairs(args.kind, count, args.negative_seed))
+    for spec in args.checkpoints:
+        model = load(args.kind, spec)
+        for i, pair in enumerate(pairs):
+            if (spec, args.mode, i) in done:
+                continue
+            t0 = time.perf_counter()
+            r = hybridpoint.register(pair["src_points"], pair["ref_points"], model, rotation_search=args.mode)
+            rec = {"checkpoint": spec, "mode": args.mode, "pairs": name, "index": i, "name": pair["name"],
+                   "right": False, "flag": bool(r.success), "confidence": float(r.confidence),
+                   "passes": len(r.search_log or [None]), "seconds": time.perf_counter() - t0}
+            records.append(rec)
+            if log:
+                with open(log, "a") as f:
+                    f.write(json.dumps(rec) + "\n")
+    return records
+
+
+def negatives_table(records: list[dict], checkpoints: list[str], mode: str) -> None:
+    for spec in checkpoints:
+        rows = [r for r in records if r["checkpoint"] == spec and r["mode"] == mode]
+        if rows:
+            worst = max(rows, key=lambda r: r["confidence"])
+            print(f"{spec[-44:]:44s} {mode:4s} negatives: {sum(r['flag'] for r in rows)} of {len(rows)} flagged "
+                  f"(should be 0); highest confidence {worst['confidence']:.2f} ({worst['name']})")
+
+
 def table(records: list[dict], checkpoints: list[str], mode: str, angles: list[float]) -> None:
     print(f"{'checkpoint':44s} {'mode':4s} {'angle':>5s} {'right':>7s} {'flagged':>7s} {'wrong-flag':>10s} "
           f"{'conf':>5s} {'passes':>6s} {'s/pair':>6s}")
@@ -126,6 +170,8 @@ def table(records: list[dict], checkpoints: list[str], mode: str, angles: list[f
             print(f"{spec[-44:]:44s} {mode:4s} {angle:4.0f}° {right:3d}/{len(rows):<3d} {ok:7d} {wrong:10d} "
                   f"{np.median([r['confidence'] for r in rows]):5.2f} {np.mean([r['passes'] for r in rows]):6.1f} "
                   f"{np.mean([r['seconds'] for r in rows]):6.1f}")
+        if not totals[3]:
+            continue
         print(f"{spec[-44:]:44s} {mode:4s} {'all':>5s} {int(totals[0]):3d}/{int(totals[3]):<3d} {int(totals[1]):7d} "
               f"{int(totals[2]):10d}")
 
@@ -143,6 +189,9 @@ def main() -> None:
     p.add_argument("--cache", default=str(Path(__file__).resolve().parents[1] / "runs" / "cache"))
     p.add_argument("--log", default=None, help="per-case JSON lines (appended; done cases skipped)")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    p.add_argument("--negatives", type=int, default=0, metavar="K",
+                   help="also K synthetic negative pairs per negative case (default 0: none)")
+    p.add_argument("--negative-seed", type=int, default=1, help="seed of the negatives (default 1)")
     args = p.parse_args()
     if args.overlap is not None and (args.kind != "indoor" or not 0.0 <= args.overlap[0] < args.overlap[1] <= 1.0):
         p.error("--overlap LO HI takes indoor pairs and 0 <= LO < HI <= 1")
@@ -150,7 +199,10 @@ def main() -> None:
         import torch
 
         torch.set_num_threads(args.threads)
+    if args.negatives < 0:
+        p.error("--negatives K takes K >= 0")
     table(run(args), args.checkpoints, args.mode, args.angles)
+    negatives_table(run_negatives(args), args.checkpoints, args.mode)
 
 
 if __name__ == "__main__":

@@ -69,3 +69,36 @@ def test_overlap_is_refused_outdoors_and_out_of_range(monkeypatch, capsys):
         else:
             raise AssertionError("accepted " + " ".join(argv))
         assert "--overlap" in capsys.readouterr().err
+
+
+def test_negatives_are_counted_flagged_and_logged_apart(tmp_path, monkeypatch, capsys):
+    import types
+
+    import hybridpoint
+    import hybridpoint.data.synthetic.negatives as N
+
+    fake_pairs = [{"name": f"case-{i}", "src_points": np.zeros((3, 3)), "ref_points": np.zeros((3, 3))}
+                  for i in range(len(N.INDOOR_CASES))]
+    seen = []
+    monkeypatch.setattr(N, "negative_pairs", lambda kind, n, seed: (seen.append((kind, n, seed)), fake_pairs[:n])[1])
+    confidences = iter([0.2, 0.7, 0.1] + [0.0] * 20)
+
+    def fake_register(src, ref, model, rotation_search):
+        c = next(confidences)
+        return types.SimpleNamespace(success=c >= 0.5, confidence=c, search_log=None)
+
+    monkeypatch.setattr(hybridpoint, "register", fake_register)
+    monkeypatch.setattr(S, "load", lambda kind, spec: None)
+    log = tmp_path / "select.jsonl"
+    args = argparse.Namespace(kind="indoor", log=str(log), checkpoints=["a"], mode="auto", negatives=1,
+                              negative_seed=3)
+    records = S.run_negatives(args)
+    assert seen == [("indoor", len(N.INDOOR_CASES), 3)] and len(records) == len(fake_pairs)
+    assert [r["flag"] for r in records[:3]] == [False, True, False] and not any(r["right"] for r in records)
+    assert {r["pairs"] for r in records} == {"negatives_3"}
+    assert S.run_negatives(args) == records  # all logged: nothing is registered again
+    S.negatives_table(records, ["a"], "auto")
+    out = capsys.readouterr().out
+    assert f"1 of {len(fake_pairs)} flagged" in out and "highest confidence 0.70 (case-1)" in out
+    args.negatives = 0
+    assert S.run_negatives(args) == []
