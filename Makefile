@@ -1,6 +1,8 @@
 # Quick start:  make demo   (environment in .venv + register the bundled sample pair)
 #               make test   (environment in .venv + the test suite)
 PYTHON ?= python3
+# A CPU wheel on this project's machines; elsewhere e.g. make demo TORCH="torch --index-url https://download.pytorch.org/whl/cpu"
+TORCH ?= torch==2.13.0
 VENV := .venv
 BIN := $(VENV)/bin
 
@@ -8,7 +10,7 @@ $(BIN)/hybridpoint: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	# torch pinned here (a CPU wheel on this machine); the package itself accepts torch>=2.1.
-	$(BIN)/pip install -q torch==2.13.0
+	$(BIN)/pip install -q $(TORCH)
 	$(BIN)/pip install -q -e '.[dev]'
 	touch $@
 
