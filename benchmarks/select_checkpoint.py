@@ -79,6 +79,22 @@ def load(kind: str, spec: str):
     return shipped_model(kind) if spec == "shipped" else hybridpoint.load_model(weights=spec, config=PRESET[kind])
 
 
+def logged(log: Path | None, name: str, kind: str) -> list[dict]:
+    """The records of pair set ``name`` already in ``log`` (lines without a set name are the kind's default set's,
+    from before sets were named)."""
+    if not log or not log.exists():
+        return []
+    default = pair_set(kind)[2]
+    records = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
+    return [r for r in records if r.get("pairs", default) == name]
+
+
+def append(log: Path | None, record: dict) -> None:
+    if log:
+        with open(log, "a") as f:
+            f.write(json.dumps(record) + "\n")
+
+
 def run(args) -> list[dict]:
     import hybridpoint
 
@@ -87,10 +103,7 @@ def run(args) -> list[dict]:
     pair_axes = axes(args.kind, args.pairs)
     success = SUCCESS["synthetic-" + args.kind]
     log = Path(args.log) if args.log else None
-    records = [json.loads(line) for line in log.read_text().splitlines() if line.strip()] if log and log.exists() \
-        else []
-    default = pair_set(args.kind)[2]
-    records = [r for r in records if r.get("pairs", default) == name]
+    records = logged(log, name, args.kind)
     done = {(r["checkpoint"], r["mode"], r["index"], r["angle"]) for r in records}
     for spec in args.checkpoints:
         model = load(args.kind, spec)
@@ -106,9 +119,7 @@ def run(args) -> list[dict]:
                        "confidence": float(r.confidence), "passes": len(r.search_log or [None]),
                        "seconds": time.perf_counter() - t0}
                 records.append(rec)
-                if log:
-                    with open(log, "a") as f:
-                        f.write(json.dumps(rec) + "\n")
+                append(log, rec)
     return records
 
 
@@ -122,9 +133,7 @@ def run_negatives(args) -> list[dict]:
         return []
     name = f"negatives_{args.negative_seed}"
     log = Path(args.log) if args.log else None
-    records = [json.loads(line) for line in log.read_text().splitlines() if line.strip()] if log and log.exists() \
-        else []
-    records = [r for r in records if r.get("pairs") == name]
+    records = logged(log, name, args.kind)
     done = {(r["checkpoint"], r["mode"], r["index"]) for r in records}
     count = args.negatives * len(INDOOR_CASES if args.kind == "indoor" else OUTDOOR_CASES)
     pairs = list(negative_pairs(args.kind, count, args.negative_seed))
@@ -139,9 +148,7 @@ def run_negatives(args) -> list[dict]:
                    "right": False, "flag": bool(r.success), "confidence": float(r.confidence),
                    "passes": len(r.search_log or [None]), "seconds": time.perf_counter() - t0}
             records.append(rec)
-            if log:
-                with open(log, "a") as f:
-                    f.write(json.dumps(rec) + "\n")
+            append(log, rec)
     return records
 
 

@@ -197,14 +197,19 @@ def test_register_checks_outputs_before_the_work(files, tmp_path, option, value,
     assert sorted(p.name for p in tmp_path.iterdir()) == []  # no folder made, no file written
 
 
-def test_visualize_html_needs_plotly_before_the_work(files, tmp_path):
-    fake = tmp_path / "fake" / "plotly"
+def _visualize_without(module, files, tmp_path, *options):
+    """``visualize`` in a subprocess where importing ``module`` fails (a stand-in package first on the path)."""
+    fake = tmp_path / "fake" / module
     fake.mkdir(parents=True)
-    (fake / "__init__.py").write_text("raise ImportError('No module named plotly')\n")
+    (fake / "__init__.py").write_text(f"raise ImportError('No module named {module}')\n")
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(fake.parent), os.environ.get("PYTHONPATH", "")])}
-    proc = subprocess.run([sys.executable, "-m", "hybridpoint.cli", "visualize", files / "src.ply", files / "ref.ply",
-                           "--weights", files / "tiny.safetensors", "--html", tmp_path / "v.html"],
+    return subprocess.run([sys.executable, "-m", "hybridpoint.cli", "visualize", files / "src.ply", files / "ref.ply",
+                           "--weights", files / "tiny.safetensors", *options],
                           capture_output=True, text=True, timeout=300, env=env)
+
+
+def test_visualize_html_needs_plotly_before_the_work(files, tmp_path):
+    proc = _visualize_without("plotly", files, tmp_path, "--html", tmp_path / "v.html")
     assert_one_line_error(proc, "plotly")
     assert not (tmp_path / "v.html").exists()
     assert_one_line_error(run("visualize", files / "src.ply", files / "ref.ply", "-t", files / "T.txt", "-o",
@@ -212,13 +217,7 @@ def test_visualize_html_needs_plotly_before_the_work(files, tmp_path):
 
 
 def test_visualize_show_needs_open3d_before_the_work(files, tmp_path):
-    fake = tmp_path / "fake" / "open3d"
-    fake.mkdir(parents=True)
-    (fake / "__init__.py").write_text("raise ImportError('No module named open3d')\n")
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(fake.parent), os.environ.get("PYTHONPATH", "")])}
-    proc = subprocess.run([sys.executable, "-m", "hybridpoint.cli", "visualize", files / "src.ply", files / "ref.ply",
-                           "--weights", files / "tiny.safetensors", "--show", "-o", tmp_path / "v.png"],
-                          capture_output=True, text=True, timeout=300, env=env)
+    proc = _visualize_without("open3d", files, tmp_path, "--show", "-o", tmp_path / "v.png")
     assert_one_line_error(proc, "Open3D")
     assert "correspondences" not in proc.stderr and not (tmp_path / "v.png").exists()  # refused before registering
 

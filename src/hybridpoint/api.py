@@ -20,7 +20,7 @@ from scipy.spatial import cKDTree
 import torch
 
 from .config import Config
-from .data.grid import grid_subsample
+from .data.grid import grid_subsample, voxel_keys
 from .data.io import as_points
 from .errors import ConfigError, HybridPointError, PointCloudError
 from .model.backbone import ReferenceCache
@@ -292,24 +292,23 @@ def _check_scale(points: np.ndarray, name: str, cfg: Config) -> None:
         raise PointCloudError(
             f"{name} spans only {extent:.4g} units, less than two of the model's coarsest voxels ({coarse} m): "
             "is the scale right? pass a scale (CLI --scale) so that units are metres, or use the indoor model")
-    _check_density(points, name, cfg)
+    _check_density(points, name, cfg, extent)
 
 
 SPARSE_CELL = 4  # input voxels: a cloud whose points mostly sit alone in cells of this many voxels is too sparse
 SPARSE_SHARE = 0.5
+_SHIPPED_GRIDS = (0.025, 0.3)  # metres: the input grids of the shipped indoor and outdoor models
 
 
-def _check_density(points: np.ndarray, name: str, cfg: Config) -> None:
+def _check_density(points: np.ndarray, name: str, cfg: Config, extent: float) -> None:
     """Points far sparser than the model's input grid leave its first convolutions without neighbours and make
     the last level's nodes nearly as many as the points (a transformer pass then takes minutes: centimetres read
     as metres give ~5,600 nodes for a room instead of ~300). Refuse with the spacing seen and a guess at the units."""
     voxel = cfg.pyramid.init_voxel_size
-    cells = np.unique(np.floor(points / (SPARSE_CELL * voxel)).astype(np.int64), axis=0)
-    if len(points) < 100 or len(cells) <= SPARSE_SHARE * len(points):
+    if len(points) < 100 or len(np.unique(voxel_keys(points, SPARSE_CELL * voxel))) <= SPARSE_SHARE * len(points):
         return
     sample = points[np.random.default_rng(0).choice(len(points), min(2000, len(points)), replace=False)]
     spacing = float(np.median(cKDTree(points).query(sample, k=2)[0][:, 1]))
-    extent = float(np.max(points.max(0) - points.min(0)))
     # A unit is a plausible guess when it puts the spacing near a shipped model's grid (2.5 cm indoor, 0.3 m outdoor).
     guesses = "; ".join(f"as {unit} its points are {spacing * u:.3g} m apart and it spans {extent * u:.3g} m: pass "
                         f"scale={u:g} (CLI --scale {u:g})" for u, unit in _UNIT_GUESSES
@@ -320,9 +319,6 @@ def _check_density(points: np.ndarray, name: str, cfg: Config) -> None:
         f"input grid, so the model sees hardly any neighbours (and a pass would take minutes); "
         + (f"are the units wrong? {guesses}; or " if guesses else "")
         + f"use a model with a coarser input grid{coarser}")
-
-
-_SHIPPED_GRIDS = (0.025, 0.3)  # metres: the input grids of the shipped indoor and outdoor models
 
 
 def _too_large_message(points: np.ndarray, name: str, extent: float, coarse: float) -> str:

@@ -127,6 +127,13 @@ def _check_device(device: Optional[str]) -> None:
 # ------------------------------------------------------------------------------------------ models
 
 
+def _check_model_choice(weights, config, model_name) -> None:
+    """``--model`` names a shipped model: with ``--weights`` or ``--config`` one of them would be dropped."""
+    if model_name is not None and (weights is not None or config is not None):
+        _fail(f"--model {model_name} names a shipped model; it cannot be combined with "
+              f"{'--weights' if weights is not None else '--config'}")
+
+
 def _model(weights, config, model_name, device):
     """The model to run; None lets ``register`` pick the shipped model that fits each pair."""
     from .api import load_model, shipped_model
@@ -134,9 +141,7 @@ def _model(weights, config, model_name, device):
     if model_name is not None:
         if model_name not in ("indoor", "outdoor"):
             _fail(f"unknown model '{model_name}' (use indoor or outdoor)")
-        if weights is not None or config is not None:  # one of them would be silently dropped
-            _fail(f"--model {model_name} names a shipped model; it cannot be combined with "
-                  f"{'--weights' if weights is not None else '--config'}")
+        _check_model_choice(weights, config, model_name)
         return shipped_model(model_name, device)
     if weights is None and config is None:
         return None
@@ -606,9 +611,7 @@ def _inspect_config(weights: Optional[Path], config: Optional[str], model_name: 
     from .config import get_config
     from .weights import MODELS
 
-    if model_name is not None and (weights is not None or config is not None):
-        _fail(f"--model {model_name} names a shipped model; it cannot be combined with "
-              f"{'--weights' if weights is not None else '--config'}")
+    _check_model_choice(weights, config, model_name)
     if weights is not None:
         from .model.checkpoint import load_checkpoint
 
