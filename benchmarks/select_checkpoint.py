@@ -73,10 +73,14 @@ def axes(kind: str, num: int) -> list[np.ndarray]:
 
 
 def load(kind: str, spec: str):
+    """The shipped model, or a weights file with its embedded config (the kind's preset for one without)."""
     import hybridpoint
     from hybridpoint.api import shipped_model
+    from hybridpoint.model.checkpoint import read_state_dict
 
-    return shipped_model(kind) if spec == "shipped" else hybridpoint.load_model(weights=spec, config=PRESET[kind])
+    if spec == "shipped":
+        return shipped_model(kind)
+    return hybridpoint.load_model(weights=spec, config=None if read_state_dict(spec)[1] else PRESET[kind])
 
 
 def logged(log: Path | None, name: str, kind: str) -> list[dict]:

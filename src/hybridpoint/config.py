@@ -76,6 +76,9 @@ class BackboneConfig:
     input_dim: int = 1
     init_dim: int = 64
     output_dim: int = 256
+    # Not in the paper: each KPConv sees its neighbours in a local reference frame of the query (weighted
+    # covariance axes, signs by the neighbours' side), so the features do not depend on the clouds' orientation.
+    local_frames: bool = False
 
 
 @dataclass
@@ -354,6 +357,10 @@ def _presets() -> dict[str, Config]:
         presets[f"{kind}-small-stage1"] = presets[f"{kind}-small"].replace(name=f"{kind}-small-stage1", train=no_turn)
     presets["indoor-small-180"] = presets["indoor-small"].replace(name="indoor-small-180",
                                                                   train={"augmentation_max_angle": 180.0})
+    # A rotation-invariant backbone (``backbone.local_frames``), trained with the reference's full random rotation.
+    presets["indoor-small-lrf"] = presets["indoor-small"].replace(
+        name="indoor-small-lrf", backbone={"local_frames": True},
+        train={"augmentation_rotation": 1.0, "augmentation_max_angle": None})
     return presets
 
 

@@ -102,3 +102,14 @@ def test_negatives_are_counted_flagged_and_logged_apart(tmp_path, monkeypatch, c
     assert f"1 of {len(fake_pairs)} flagged" in out and "highest confidence 0.70 (case-1)" in out
     args.negatives = 0
     assert S.run_negatives(args) == []
+
+
+def test_a_checkpoint_is_loaded_with_its_own_embedded_config(tmp_path):
+    """A stage whose config differs from the kind's preset (here local frames) must not be run as the preset."""
+    from hybridpoint.model.checkpoint import create_model, save_checkpoint
+    from tests.helpers import tiny_config
+
+    path = tmp_path / "model.safetensors"
+    save_checkpoint(create_model(tiny_config().replace(backbone={"local_frames": True}), seed=0), path)
+    model = S.load("indoor", str(path))
+    assert model.cfg.backbone.local_frames and model.cfg.backbone.init_dim == tiny_config().backbone.init_dim

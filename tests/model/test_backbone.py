@@ -26,7 +26,7 @@ def _backbone(model, batch, reference=None):
     inputs = (batch["features"], batch["points"], batch["neighbors"], batch["subsampling"], batch["upsampling"])
     with torch.no_grad():
         if reference is None:
-            return model.backbone(*inputs)
+            return model.backbone(*inputs, batch["lengths"])
         return model.backbone.forward_with_reference(*inputs, [int(n[0]) for n in batch["lengths"]], reference)
 
 
@@ -100,3 +100,18 @@ def test_the_cache_keeps_what_a_rigid_move_of_the_source_leaves_unchanged(model_
     # move can swap two equidistant anchors; either choice is the reference's computation).
     close = torch.isclose(cache.embeddings[1], src_embed, rtol=1e-4, atol=1e-4)
     assert close.float().mean() > 0.999
+
+
+def test_local_frames_make_the_features_independent_of_the_source_orientation():
+    cfg = tiny_config().replace(backbone={"local_frames": True})
+    model = create_model(cfg, seed=0).eval()
+    src, ref, _ = room_pair(0)
+    batch = build_pyramid([ref.astype(np.float32), src.astype(np.float32)], cfg, full_upsampling=False).to_torch()
+    R = np.array([[0.36, 0.48, -0.8], [-0.8, 0.6, 0.0], [0.48, 0.64, 0.6]])  # 0.96 rad about a tilted axis
+    turned = rotate_source(batch, R, np.asarray(src.mean(axis=0)))
+    for level, (a, b) in enumerate(zip(_backbone(model, batch), _backbone(model, turned))):
+        err = ((a - b).norm(dim=1) / a.norm(dim=1).clamp(min=1e-6)).median()
+        assert err < 1e-3, (level, float(err))
+    plain = create_model(tiny_config(), seed=0).eval()
+    a, b = _backbone(plain, batch)[0], _backbone(plain, turned)[0]
+    assert ((a - b).norm(dim=1) / a.norm(dim=1).clamp(min=1e-6)).median() > 1e-2  # a rigid kernel is not

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from hybridpoint.model.kpconv import GroupNorm, KPConv, NormSplit, norm_split
+from hybridpoint.model.kpconv import GroupNorm, KPConv, NormSplit, norm_split, query_normals
 
 
 @pytest.mark.parametrize("offset", [0.0, 50.0])
@@ -126,3 +126,44 @@ def test_the_source_alone_is_normalised_by_the_statistics_of_the_whole_batch(shi
         with norm_split(NormSplit(split.ref_rows, split.moments, replaying=True)):
             alone = norm(src)
     torch.testing.assert_close(alone, whole[2000:], rtol=1e-5, atol=1e-5)
+
+
+def _rotation(seed: int) -> torch.Tensor:
+    q, r = torch.linalg.qr(torch.randn(3, 3, generator=torch.Generator().manual_seed(seed), dtype=torch.float64))
+    q = q * torch.sign(torch.diagonal(r))
+    return (q if torch.det(q) > 0 else -q).float()
+
+
+def test_local_frames_make_kpconv_invariant_to_rotation():
+    g = torch.Generator().manual_seed(1)
+    s_points = torch.rand(3000, 3, generator=g)
+    q_points = s_points[::3].clone()
+    dist, idx = torch.cdist(q_points, s_points).topk(24, dim=1, largest=False)
+    idx[dist > 0.12] = len(s_points)
+    feats = torch.relu(torch.randn(3000, 4, generator=g))
+    centre = s_points.mean(dim=0).expand(len(q_points), 3)
+    R = _rotation(0)
+    plain = KPConv(4, 8, kernel_size=15, radius=0.12, sigma=0.1)
+    assert (plain(feats, q_points @ R.T, s_points @ R.T, idx) - plain(feats, q_points, s_points, idx)).abs().max() > 1e-2
+    conv = KPConv(4, 8, kernel_size=15, radius=0.12, sigma=0.1, local_frames=True)
+    out = conv(feats, q_points, s_points, idx, query_normals(q_points, s_points, idx, centre, 0.12))
+    q, s, c = q_points @ R.T, s_points @ R.T, centre @ R.T
+    torch.testing.assert_close(conv(feats, q, s, idx, query_normals(q, s, idx, c, 0.12)), out, rtol=1e-3, atol=1e-4)
+    assert not torch.allclose(out, plain(feats, q_points, s_points, idx))
+    with pytest.raises(ValueError, match="normals"):
+        conv(feats, q_points, s_points, idx)
+
+
+def test_local_normals_point_to_the_centre_and_turn_with_the_cloud():
+    from hybridpoint.model.kpconv import local_normals
+
+    g = torch.Generator().manual_seed(2)
+    rel = torch.randn(50, 20, 3, generator=g) * torch.tensor([1.0, 0.6, 0.05])  # flat patches, normal ±z
+    valid = torch.ones(50, 20, dtype=torch.bool)
+    valid[:, 15:] = False
+    towards = torch.randn(50, 3, generator=g)
+    n = local_normals(rel, valid, 5.0, towards)  # (50, 3)
+    torch.testing.assert_close(n.norm(dim=1), torch.ones(50))
+    assert torch.all(n[:, 2].abs() > 0.95) and torch.all((n * towards).sum(1) >= 0)
+    R = _rotation(3)
+    torch.testing.assert_close(local_normals(rel @ R.T, valid, 5.0, towards @ R.T), n @ R.T, atol=1e-4, rtol=0)

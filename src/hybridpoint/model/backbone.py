@@ -10,7 +10,7 @@ import torch.nn as nn
 
 from ..config import BackboneConfig, PyramidConfig
 from .kpconv import (ConvBlock, KPConv, LastUnaryBlock, NormSplit, ResidualBlock, UnaryBlock, nearest_upsample,
-                     norm_split)
+                     norm_split, query_normals)
 from .stages import Patches
 
 
@@ -47,15 +47,17 @@ class KPConvFPN(nn.Module):
         d, k, gn = cfg.init_dim, cfg.kernel_size, cfg.group_norm
         r = pyramid.init_radius
         s = cfg.init_sigma
-        self.encoder1_1 = ConvBlock(cfg.input_dim, d, k, r, s, gn)
-        self.encoder1_2 = ResidualBlock(d, 2 * d, k, r, s, gn)
+        lf = self.local_frames = cfg.local_frames
+        self.encoder1_1 = ConvBlock(cfg.input_dim, d, k, r, s, gn, local_frames=lf)
+        self.encoder1_2 = ResidualBlock(d, 2 * d, k, r, s, gn, local_frames=lf)
         for stage in range(2, self.num_stages + 1):
             c_in, c_out = d * 2 ** (stage - 1), d * 2**stage
             r_prev, s_prev = r * 2 ** (stage - 2), s * 2 ** (stage - 2)
             r_cur, s_cur = r * 2 ** (stage - 1), s * 2 ** (stage - 1)
-            setattr(self, f"encoder{stage}_1", ResidualBlock(c_in, c_in, k, r_prev, s_prev, gn, strided=True))
-            setattr(self, f"encoder{stage}_2", ResidualBlock(c_in, c_out, k, r_cur, s_cur, gn))
-            setattr(self, f"encoder{stage}_3", ResidualBlock(c_out, c_out, k, r_cur, s_cur, gn))
+            setattr(self, f"encoder{stage}_1", ResidualBlock(c_in, c_in, k, r_prev, s_prev, gn, strided=True,
+                                                             local_frames=lf))
+            setattr(self, f"encoder{stage}_2", ResidualBlock(c_in, c_out, k, r_cur, s_cur, gn, local_frames=lf))
+            setattr(self, f"encoder{stage}_3", ResidualBlock(c_out, c_out, k, r_cur, s_cur, gn, local_frames=lf))
         for stage in range(self.num_stages - 1, 2, -1):
             setattr(self, f"decoder{stage}", UnaryBlock(3 * d * 2**stage, d * 2**stage, gn))
         self.decoder2 = LastUnaryBlock(3 * d * 4, cfg.output_dim)
@@ -68,16 +70,29 @@ class KPConvFPN(nn.Module):
                 module.reset_parameters(rng)
 
     def forward(self, feats: torch.Tensor, points: list[torch.Tensor], neighbors: list[torch.Tensor],
-                subsampling: list[torch.Tensor], upsampling: list[torch.Tensor]) -> list[torch.Tensor]:
+                subsampling: list[torch.Tensor], upsampling: list[torch.Tensor],
+                lengths: list[torch.Tensor] | None = None) -> list[torch.Tensor]:
         """
         Args:
             feats: (N0, input_dim) input features (ones).
             points / neighbors: per level (N_i, 3) / (N_i, H_i).
             subsampling / upsampling: per level i < S-1, (N_{i+1}, H) / (N_i, H).
+            lengths: per level (B,) points of each stacked cloud; needed with ``local_frames`` only.
         Returns:
             features per level 1..S-1: ``[(N_1, output_dim), (N_2, ...), ..., (N_{S-1}, init_dim * 2**S)]``.
         """
-        return self._encode_decode(feats, points, neighbors, subsampling, upsampling)
+        return self._encode_decode(feats, points, neighbors, subsampling, upsampling, self._centres(points, lengths))
+
+    def _centres(self, points: list[torch.Tensor], lengths: list[torch.Tensor] | None) -> list[torch.Tensor] | None:
+        """Per level (N_i, 3): the centroid of each point's cloud at level 0 (``local_frames`` only, else None)."""
+        if not self.local_frames:
+            return None
+        if lengths is None:
+            raise ValueError("a backbone with local frames needs the clouds' lengths")
+        counts = [[int(n) for n in level] for level in lengths]
+        centroids = torch.stack([c.mean(dim=0) for c in torch.split(points[0], counts[0])])  # (B, 3)
+        return [torch.repeat_interleave(centroids, torch.as_tensor(n, device=centroids.device), dim=0)
+                for n in counts[:len(points)]]
 
     def forward_with_reference(self, feats: torch.Tensor, points: list[torch.Tensor],
                                neighbors: list[torch.Tensor], subsampling: list[torch.Tensor],
@@ -85,10 +100,12 @@ class KPConvFPN(nn.Module):
                                reference: ReferenceCache) -> list[torch.Tensor]:
         """:meth:`forward` on one stacked [ref, src] pair (``ref_lengths``: the reference's rows per level),
         recording into an empty ``reference`` or running only the source's rows against a filled one."""
+        both = [torch.as_tensor([n, len(p) - n]) for p, n in zip(points, ref_lengths)]
+        centres = self._centres(points, both)
         if reference.features is None:
             split = NormSplit({len(p): n for p, n in zip(points, ref_lengths)})
             with norm_split(split):
-                outputs = self._encode_decode(feats, points, neighbors, subsampling, upsampling)
+                outputs = self._encode_decode(feats, points, neighbors, subsampling, upsampling, centres)
             reference.features = [out[:n] for out, n in zip(outputs, ref_lengths[1:])]
             reference.split = split
             return outputs
@@ -98,20 +115,32 @@ class KPConvFPN(nn.Module):
         src_neighbors = [nb[k:] - k for nb, k in zip(neighbors, n)]
         src_down = [d[n[i + 1]:] - n[i] for i, d in enumerate(subsampling)]
         src_up = [u[n[i]:] - n[i + 1] for i, u in enumerate(upsampling)]
+        src_centres = None if centres is None else [c[k:] for c, k in zip(centres, n)]
         with norm_split(replace(reference.split, replaying=True, position=0)):
-            src_out = self._encode_decode(feats[n[0]:], src_points, src_neighbors, src_down, src_up)
+            src_out = self._encode_decode(feats[n[0]:], src_points, src_neighbors, src_down, src_up, src_centres)
         return [torch.cat([ref, src], 0) for ref, src in zip(reference.features, src_out)]
 
     def _encode_decode(self, feats: torch.Tensor, points: list[torch.Tensor], neighbors: list[torch.Tensor],
-                       subsampling: list[torch.Tensor], upsampling: list[torch.Tensor]) -> list[torch.Tensor]:
-        x = self.encoder1_1(feats, points[0], points[0], neighbors[0])
-        x = self.encoder1_2(x, points[0], points[0], neighbors[0])
+                       subsampling: list[torch.Tensor], upsampling: list[torch.Tensor],
+                       centres: list[torch.Tensor] | None = None) -> list[torch.Tensor]:
+        def normals(block: nn.Module, lv: int, supports: torch.Tensor, indices: torch.Tensor):
+            """The queries' normals for ``block``'s KPConv (``local_frames``), shared by the blocks that follow."""
+            if centres is None:
+                return None
+            return query_normals(points[lv], supports, indices, centres[lv], block.KPConv.radius)
+
+        n = normals(self.encoder1_1, 0, points[0], neighbors[0])
+        x = self.encoder1_1(feats, points[0], points[0], neighbors[0], n)
+        x = self.encoder1_2(x, points[0], points[0], neighbors[0], n)
         encoded = [x]
         for stage in range(2, self.num_stages + 1):
             lv = stage - 1
-            x = getattr(self, f"encoder{stage}_1")(x, points[lv], points[lv - 1], subsampling[lv - 1])
-            x = getattr(self, f"encoder{stage}_2")(x, points[lv], points[lv], neighbors[lv])
-            x = getattr(self, f"encoder{stage}_3")(x, points[lv], points[lv], neighbors[lv])
+            strided, second, third = (getattr(self, f"encoder{stage}_{i}") for i in (1, 2, 3))
+            x = strided(x, points[lv], points[lv - 1], subsampling[lv - 1],
+                        normals(strided, lv, points[lv - 1], subsampling[lv - 1]))
+            n = normals(second, lv, points[lv], neighbors[lv])
+            x = second(x, points[lv], points[lv], neighbors[lv], n)
+            x = third(x, points[lv], points[lv], neighbors[lv], n)
             encoded.append(x)
         outputs = [x]
         latent = x

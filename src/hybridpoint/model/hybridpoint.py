@@ -64,7 +64,7 @@ class HybridPoint(nn.Module):
         with timer("backbone"):
             inputs = (batch["features"], points, batch["neighbors"], batch["subsampling"], batch["upsampling"])
             if reference is None:
-                feats_list = self.backbone(*inputs)
+                feats_list = self.backbone(*inputs, lengths)
             else:
                 if lengths[0].shape[0] != 2:
                     raise ValueError("a ReferenceCache serves one [ref, src] pair")

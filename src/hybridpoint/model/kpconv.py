@@ -113,18 +113,50 @@ def _base_disposition(kernel_size: int) -> np.ndarray:
     return _DISPOSITIONS[kernel_size]
 
 
+def local_normals(rel: torch.Tensor, valid: torch.Tensor, radius: float, towards: torch.Tensor) -> torch.Tensor:
+    """(m, 3) unit normals of each query's neighbourhood: the smallest eigenvector of the covariance of its neighbour
+    offsets ``rel`` (m, H, 3), weighted by ``radius - |offset|`` over the ``valid`` (m, H) neighbours, signed to
+    point along ``towards`` (m, 3) (the direction to the query's cloud centre: the inside of a room, the outside
+    of an object). A rotation of the cloud turns them with it."""
+    w = (radius - rel.norm(dim=-1)).clamp_(min=0.0) * valid  # (m, H)
+    cov = torch.einsum("mh,mhi,mhj->mij", w, rel, rel)  # (m, 3, 3)
+    eye = torch.eye(3, dtype=rel.dtype, device=rel.device)
+    normal = torch.linalg.eigh(cov + 1e-12 * eye)[1][..., 0]  # (m, 3), smallest eigenvalue first
+    side = (normal * towards).sum(-1, keepdim=True)  # (m, 1)
+    return normal * torch.where(side < 0, -1.0, 1.0).to(rel.dtype)
+
+
+def query_normals(q_points: torch.Tensor, s_points: torch.Tensor, neighbor_indices: torch.Tensor,
+                  centres: torch.Tensor, radius: float) -> torch.Tensor:
+    """(M, 3) :func:`local_normals` of the (M, 3) queries over their supports (``neighbor_indices`` (M, H), padded
+    with N), each signed towards its cloud's centre in ``centres`` (M, 3)."""
+    out = []
+    with torch.no_grad():
+        for start in range(0, len(q_points), _CHUNK):
+            idx = neighbor_indices[start:start + _CHUNK]  # (m, H)
+            queries = q_points[start:start + _CHUNK]
+            valid = idx < len(s_points)
+            rel = s_points[idx.clamp(max=len(s_points) - 1)] - queries.unsqueeze(1)  # (m, H, 3)
+            out.append(local_normals(rel, valid, radius, centres[start:start + _CHUNK] - queries))
+    return torch.cat(out, 0) if len(out) != 1 else out[0]
+
+
 class KPConv(nn.Module):
     """Rigid kernel point convolution with linear influence ``max(0, 1 - d / sigma)``.
 
     The output is divided by the number of neighbours whose input features sum to > 0 (at least 1): the
-    reference's normalisation, which also excludes padded neighbours.
+    reference's normalisation, which also excludes padded neighbours. With ``local_frames`` (not in the paper)
+    the kernel sees each offset as (its distance from the normal line, 0, its height along the normal), given the
+    query's oriented normal (:func:`query_normals`): the response then depends neither on the cloud's orientation
+    nor on a direction within the surface, which no local frame fixes repeatably on flat ground.
     """
 
     def __init__(self, in_channels: int, out_channels: int, kernel_size: int, radius: float, sigma: float,
-                 bias: bool = True):
+                 bias: bool = True, local_frames: bool = False):
         super().__init__()
         self.in_channels, self.out_channels = in_channels, out_channels
         self.kernel_size, self.radius, self.sigma = kernel_size, radius, sigma
+        self.local_frames = local_frames
         self.weights = nn.Parameter(torch.zeros(kernel_size, in_channels, out_channels))
         self.bias = nn.Parameter(torch.zeros(out_channels)) if bias else None
         self.register_buffer("kernel_points", torch.zeros(kernel_size, 3))
@@ -147,7 +179,8 @@ class KPConv(nn.Module):
                           kernel.pow(2).sum(-1, keepdim=True).T * inv], 0)
 
     @staticmethod
-    def _influence(neighbors: torch.Tensor, queries: torch.Tensor, kernel: torch.Tensor) -> torch.Tensor:
+    def _influence(neighbors: torch.Tensor, queries: torch.Tensor, kernel: torch.Tensor,
+                   normals: torch.Tensor | None = None) -> torch.Tensor:
         """Linear influence ``max(0, 1 - |p - q - k| / sigma)``: (m, H, 3), (m, 3), (7, K) -> (m, H, K).
 
         |x - k|² = |x|² - 2x·k + |k|² as one GEMM, then clamping to [0, 1] before the root gives the ``max(0, .)``.
@@ -158,19 +191,24 @@ class KPConv(nn.Module):
         m, h, _ = neighbors.shape
         terms = neighbors.new_empty((m, h, 7))  # [x, x², 1] per neighbour, x relative to its query
         rel = torch.sub(neighbors, queries.unsqueeze(1), out=terms[..., :3])
+        if normals is not None:  # (m, 3): offsets as (distance from the normal line, 0, height along it)
+            height = torch.einsum("mhi,mi->mh", rel, normals)
+            radial = (rel.square().sum(-1) - height.square()).clamp_(min=0.0).sqrt_()
+            terms[..., 0], terms[..., 1], terms[..., 2] = radial, 0.0, height
         torch.square(rel, out=terms[..., 3:6])
         terms[..., 6] = 1.0
         influence = (terms.view(m * h, 7) @ kernel).view(m, h, -1)  # (m * H, 7) @ (7, K) -> (m, H, K) = |x - k|²/σ²
         return influence.clamp_(0.0, 1.0).sqrt_().neg_().add_(1.0)
 
     def forward(self, s_feats: torch.Tensor, q_points: torch.Tensor, s_points: torch.Tensor,
-                neighbor_indices: torch.Tensor) -> torch.Tensor:
+                neighbor_indices: torch.Tensor, normals: torch.Tensor | None = None) -> torch.Tensor:
         """
         Args:
             s_feats: (N, C_in) support features.
             q_points: (M, 3) query points.
             s_points: (N, 3) support points.
             neighbor_indices: (M, H) int64 indices into supports, padded with N.
+            normals: (M, 3) the queries' :func:`query_normals` (``local_frames`` only).
         Returns:
             (M, C_out) features.
         """
@@ -180,6 +218,8 @@ class KPConv(nn.Module):
         # The reference divides by the neighbours whose features sum to > 0; summing before the gather gives the
         # same bits for a fraction of the work.
         feat_positive = (padded_feats.sum(-1) > 0).to(s_feats.dtype)  # (N+1,)
+        if self.local_frames and normals is None:
+            raise ValueError("a KPConv with local frames needs the normals of its queries")
         weights = self.weights.reshape(-1, self.out_channels)  # (K * C_in, C_out)
         kernel = self._distance_kernel()
         outputs = []
@@ -187,8 +227,10 @@ class KPConv(nn.Module):
             idx = neighbor_indices[start:start + _CHUNK]  # (m, H)
             m, h = idx.shape
             flat = idx.reshape(-1)
-            influence = self._influence(torch.index_select(padded_points, 0, flat).view(m, h, 3),
-                                        q_points[start:start + _CHUNK], kernel)  # (m, H, K)
+            neighbors = torch.index_select(padded_points, 0, flat).view(m, h, 3)
+            queries = q_points[start:start + _CHUNK]
+            chunk_normals = normals[start:start + _CHUNK] if self.local_frames else None
+            influence = self._influence(neighbors, queries, kernel, chunk_normals)  # (m, H, K)
             neighbor_feats = torch.index_select(padded_feats, 0, flat).view(m, h, -1)  # (m, H, C_in)
             weighted = torch.bmm(influence.transpose(1, 2), neighbor_feats)  # (m, K, C_in), BLAS reads it transposed
             neighbor_num = torch.index_select(feat_positive, 0, flat).view(m, h).sum(-1).clamp_(min=1)  # (m,)
@@ -323,13 +365,13 @@ class ConvBlock(nn.Module):
     """KPConv -> GroupNorm -> LeakyReLU (the first block)."""
 
     def __init__(self, in_channels: int, out_channels: int, kernel_size: int, radius: float, sigma: float,
-                 group_norm: int):
+                 group_norm: int, local_frames: bool = False):
         super().__init__()
-        self.KPConv = KPConv(in_channels, out_channels, kernel_size, radius, sigma)
+        self.KPConv = KPConv(in_channels, out_channels, kernel_size, radius, sigma, local_frames=local_frames)
         self.norm = GroupNorm(group_norm, out_channels)
 
-    def forward(self, s_feats, q_points, s_points, neighbor_indices):
-        x = self.norm(self.KPConv(s_feats, q_points, s_points, neighbor_indices))
+    def forward(self, s_feats, q_points, s_points, neighbor_indices, normals=None):
+        x = self.norm(self.KPConv(s_feats, q_points, s_points, neighbor_indices, normals))
         return _leaky_relu(x)
 
 
@@ -337,12 +379,12 @@ class ResidualBlock(nn.Module):
     """Bottleneck residual KPConv block; strided blocks max-pool the shortcut over the neighbour row."""
 
     def __init__(self, in_channels: int, out_channels: int, kernel_size: int, radius: float, sigma: float,
-                 group_norm: int, strided: bool = False):
+                 group_norm: int, strided: bool = False, local_frames: bool = False):
         super().__init__()
         mid = out_channels // 4
         self.strided = strided
         self.unary1 = UnaryBlock(in_channels, mid, group_norm) if in_channels != mid else nn.Identity()
-        self.KPConv = KPConv(mid, mid, kernel_size, radius, sigma)
+        self.KPConv = KPConv(mid, mid, kernel_size, radius, sigma, local_frames=local_frames)
         self.norm_conv = GroupNorm(group_norm, mid)
         self.unary2 = UnaryBlock(mid, out_channels, group_norm, has_relu=False)
         if in_channels != out_channels:
@@ -350,9 +392,9 @@ class ResidualBlock(nn.Module):
         else:
             self.unary_shortcut = nn.Identity()
 
-    def forward(self, s_feats, q_points, s_points, neighbor_indices):
+    def forward(self, s_feats, q_points, s_points, neighbor_indices, normals=None):
         x = self.unary1(s_feats)
-        x = self.KPConv(x, q_points, s_points, neighbor_indices)
+        x = self.KPConv(x, q_points, s_points, neighbor_indices, normals)
         x = _leaky_relu(self.norm_conv(x))
         x = self.unary2(x)
         shortcut = maxpool(s_feats, neighbor_indices) if self.strided else s_feats
