@@ -76,8 +76,9 @@ class BackboneConfig:
     input_dim: int = 1
     init_dim: int = 64
     output_dim: int = 256
-    # Not in the paper: each KPConv sees its neighbours in a local reference frame of the query (weighted
-    # covariance axes, signs by the neighbours' side), so the features do not depend on the clouds' orientation.
+    # Not in the paper: each KPConv sees its neighbours relative to the query's normal (signed towards its cloud's
+    # centroid), as distance from the normal line and height along it, so the features do not depend on the
+    # clouds' orientation (model/kpconv.py: query_normals).
     local_frames: bool = False
 
 

@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from hybridpoint.model.kpconv import GroupNorm, KPConv, NormSplit, norm_split, query_normals
+from tests.helpers import random_transform
 
 
 @pytest.mark.parametrize("offset", [0.0, 50.0])
@@ -129,9 +130,7 @@ def test_the_source_alone_is_normalised_by_the_statistics_of_the_whole_batch(shi
 
 
 def _rotation(seed: int) -> torch.Tensor:
-    q, r = torch.linalg.qr(torch.randn(3, 3, generator=torch.Generator().manual_seed(seed), dtype=torch.float64))
-    q = q * torch.sign(torch.diagonal(r))
-    return (q if torch.det(q) > 0 else -q).float()
+    return torch.from_numpy(random_transform(seed, angle_deg=75.0)[:3, :3]).float()
 
 
 def test_local_frames_make_kpconv_invariant_to_rotation():

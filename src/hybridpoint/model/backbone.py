@@ -100,8 +100,8 @@ class KPConvFPN(nn.Module):
                                reference: ReferenceCache) -> list[torch.Tensor]:
         """:meth:`forward` on one stacked [ref, src] pair (``ref_lengths``: the reference's rows per level),
         recording into an empty ``reference`` or running only the source's rows against a filled one."""
-        both = [torch.as_tensor([n, len(p) - n]) for p, n in zip(points, ref_lengths)]
-        centres = self._centres(points, both)
+        centres = self._centres(points, [torch.as_tensor([n, len(p) - n]) for p, n in zip(points, ref_lengths)]) \
+            if self.local_frames else None
         if reference.features is None:
             split = NormSplit({len(p): n for p, n in zip(points, ref_lengths)})
             with norm_split(split):

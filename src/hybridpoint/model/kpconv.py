@@ -212,14 +212,14 @@ class KPConv(nn.Module):
         Returns:
             (M, C_out) features.
         """
+        if self.local_frames and normals is None:
+            raise ValueError("a KPConv with local frames needs the normals of its queries")
         pad = s_points.new_full((1, 3), _PAD_COORD)
         padded_points = torch.cat([s_points, pad], 0)  # (N+1, 3), row N far away
         padded_feats = torch.cat([s_feats, s_feats.new_zeros((1, s_feats.shape[1]))], 0)  # (N+1, C_in)
         # The reference divides by the neighbours whose features sum to > 0; summing before the gather gives the
         # same bits for a fraction of the work.
         feat_positive = (padded_feats.sum(-1) > 0).to(s_feats.dtype)  # (N+1,)
-        if self.local_frames and normals is None:
-            raise ValueError("a KPConv with local frames needs the normals of its queries")
         weights = self.weights.reshape(-1, self.out_channels)  # (K * C_in, C_out)
         kernel = self._distance_kernel()
         outputs = []
