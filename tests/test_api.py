@@ -483,6 +483,19 @@ def test_a_room_search_starts_from_the_plane_frame_hypotheses_and_stops_at_its_b
                                 max_passes=1).num_hypotheses == 1
 
 
+def test_auto_runs_one_pass_with_a_rotation_invariant_model(monkeypatch):
+    """A local-frames model answers the same for a turned source, so "auto" does not search even when its first
+    pass fails; "on" still runs the plan the user asked for."""
+    from hybridpoint.model.checkpoint import create_model
+    from tests.helpers import tiny_config
+
+    model = create_model(tiny_config().replace(backbone={"local_frames": True}), seed=0).eval()
+    src, ref, _ = room_pair(0)
+    _script_failing_passes(monkeypatch)
+    assert hybridpoint.register(src, ref, model, rotation_search="auto", refine=None).num_hypotheses == 1
+    assert hybridpoint.register(src, ref, model, rotation_search="on", refine=None, max_passes=3).num_hypotheses == 3
+
+
 @pytest.mark.parametrize("bad", [0, -3, 2.5, True, "24"])
 def test_max_passes_must_be_a_positive_integer(tiny_model, bad):
     src, ref, _ = room_pair(0)

@@ -394,7 +394,8 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
             copies of the source (by each pass's own estimate, then by seed rotations;
             :mod:`.registration.rotation_search`) until one succeeds, check that success against its rivals, and
             keep the most confident result; ``"on"``: run the whole search plan (at most ``max_passes``); ``"off"`` /
-            False: the paper's single pass (the reference's computation exactly). Either way, when the first pass
+            False: the paper's single pass (the reference's computation exactly). A rotation-invariant model
+            (``backbone.local_frames``) gives the same answer for a turned source, so ``"auto"`` runs one pass. Either way, when the first pass
             fails and one cloud on its own is degenerate (a plane, a line, a sphere), the result is a failure that
             says so, without a search. None (default):
             ``$HYBRIDPOINT_ROTATION_SEARCH``, else ``"auto"``.
@@ -482,7 +483,8 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
     timings["assessment"] += time.perf_counter() - t0
     if degenerate is not None:  # a plane, a line, a sphere: no rotation can help
         best_verdict = degenerate
-    elif mode == "on" or (mode == "auto" and best_verdict.confidence < rs.DECISIVE):
+    elif mode == "on" or (mode == "auto" and best_verdict.confidence < rs.DECISIVE
+                          and not cfg.backbone.local_frames):  # an invariant model answers the same turned
         center = src_pts.astype(np.float64).mean(axis=0)
         planes = _plane_hypotheses(ref_pts, src_pts, cfg, timings) if space == "so3" else None
         if space == "yaw":
