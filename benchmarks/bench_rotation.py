@@ -11,15 +11,17 @@ the vertical for LiDAR) and the ground truth composed accordingly:
   never trained on), 0/45/90/135/180° (outdoor about the vertical), success RMSE < 0.2 m / RRE < 5°, RTE < 2 m.
 
 Ours is ``hybridpoint.register(src, ref, **register_kwargs)`` on the clouds as they are (the shipped model it
-picks); FPFH + RANSAC is ``compare_baselines.fpfh_methods`` (5 cm voxel indoor, 0.3 m for LiDAR, 100k
+picks, or the ``--weights`` checkpoint, with its embedded config or ``--config``, on every list given: pick the
+lists of its kind); FPFH + RANSAC is ``compare_baselines.fpfh_methods`` (5 cm voxel indoor, 0.3 m for LiDAR, 100k
 iterations). Rows per (list, rotation, method): n, RR, median RRE / RTE over the successes, s/pair (mean, max)
 and, for ours, how the results' ``success`` flag did: flagged and correct (ok), flagged and wrong (wrong),
-not flagged though correct (missed); network passes per pair (mean/max). ``--negatives`` adds the synthetic pairs that cannot be registered
-(``data.synthetic.negatives``): how many of them ours flags successful (should be none).
+not flagged though correct (missed); network passes per pair (mean/max). ``--negatives`` adds the synthetic pairs
+that cannot be registered (``data.synthetic.negatives``): how many of them ours flags successful (should be none).
 
 Usage: python benchmarks/bench_rotation.py [--lists 3DMatch 3DLoMatch KITTI synthetic-indoor synthetic-outdoor]
            [--angles 0 90 180] [--limit N] [--first I] [--synthetic-pairs N] [--no-baseline] [--negatives
-           [--negatives-per-case K]] [--register-kwargs '{"rotation_search": false}'] [--seed S] [--out runs.jsonl]
+           [--negatives-per-case K]] [--register-kwargs '{"rotation_search": false}'] [--weights W.safetensors
+           [--config PRESET]] [--seed S] [--out runs.jsonl]
 Real pairs are for evaluation only: choose checkpoints and thresholds on the synthetic sets.
 """
 
@@ -305,6 +307,20 @@ def parse_register_kwargs(text: str) -> dict[str, Any]:
     return kwargs
 
 
+def load_weights(weights: str | None, config: str | None) -> Any:
+    """The ``--weights`` model (None without it); a file that does not load is a one-line error."""
+    if weights is None:
+        if config is not None:
+            fail("--config needs --weights")
+        return None
+    import hybridpoint
+
+    try:
+        return hybridpoint.load_model(weights=weights, config=config)
+    except hybridpoint.HybridPointError as exc:
+        fail(f"--weights {weights}: {exc}")
+
+
 def check_out(path: str | None) -> Path | None:
     if path is None:
         return None
@@ -337,6 +353,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--negative-kinds", nargs="+", choices=["indoor", "outdoor"], default=["indoor", "outdoor"],
                    help="which negatives --negatives runs (both)")
     p.add_argument("--register-kwargs", default="{}", help="JSON object of extra hybridpoint.register keywords")
+    p.add_argument("--weights", default=None, help="a checkpoint to run instead of the shipped models, on every "
+                   "list given (and --negatives)")
+    p.add_argument("--config", default=None, help="with --weights: a preset or config.json (default: the config "
+                   "the checkpoint embeds)")
     p.add_argument("--seed", type=int, default=0, help="rotation axes and negatives (0)")
     p.add_argument("--out", default=None, help="append one JSON line per run to this file")
     return p
@@ -363,6 +383,7 @@ def main(argv: list[str] | None = None) -> None:
         fail("nothing to run: give --lists or --negatives")
     kwargs = parse_register_kwargs(args.register_kwargs)
     out = check_out(args.out)
+    model = load_weights(args.weights, args.config)
     have_o3d = not args.no_baseline
     if have_o3d:
         try:
@@ -373,9 +394,12 @@ def main(argv: list[str] | None = None) -> None:
 
     from hybridpoint.errors import ConfigError
 
-    warm_up(args.lists, args.negative_kinds if args.negatives else [])
+    if model is None:
+        warm_up(args.lists, args.negative_kinds if args.negatives else [])
     started = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
-    rec = Recorder(out, {"run": started, "register_kwargs": kwargs, "seed": args.seed})
+    rec = Recorder(out, {"run": started, "register_kwargs": kwargs, "seed": args.seed,
+                         **({"weights": args.weights} if args.weights else {})})
+    call = {**kwargs, "model": model} if model is not None else kwargs
     try:
         for name in args.lists:
             angles = args.angles or list(DEFAULT_ANGLES.get(name, ANGLES))
@@ -387,7 +411,7 @@ def main(argv: list[str] | None = None) -> None:
                         "axis": case.axis.tolist()}
                 line = f"  {name} #{case.index} {case.angle:g}°:"
                 if not args.no_ours:
-                    result, error, secs = run_ours(case.src, case.ref, kwargs)
+                    result, error, secs = run_ours(case.src, case.ref, call)
                     T = result.transform if result is not None else np.eye(4)
                     correct = result is not None and bool(SUCCESS[name](case.T_gt, T, case.src))
                     rec.add({**base, "method": "ours", "correct": correct, "seconds": secs, "error": error or None,
@@ -409,7 +433,7 @@ def main(argv: list[str] | None = None) -> None:
                 if kind not in args.negative_kinds:
                     continue
                 for pair in negative_pairs(kind, args.negatives_per_case * len(names), args.seed):
-                    result, error, secs = run_ours(pair["src_points"], pair["ref_points"], kwargs)
+                    result, error, secs = run_ours(pair["src_points"], pair["ref_points"], call)
                     rec.add({"section": "negatives", "kind": kind, "case": pair["case"], "name": pair["name"],
                              "method": "ours", "correct": False, "seconds": secs, "error": error or None,
                              **result_fields(result)})
@@ -421,8 +445,9 @@ def main(argv: list[str] | None = None) -> None:
     finally:
         rec.close()
 
-    print(f"\nregister kwargs: {json.dumps(kwargs)}; seed {args.seed}; RR success: 3DMatch-like RMSE(src) < 0.2 m, "
-          "KITTI RRE < 1° & RTE < 0.3 m, synthetic-outdoor RRE < 5° & RTE < 2 m")
+    weights = f"; weights {args.weights}" if args.weights else ""
+    print(f"\nregister kwargs: {json.dumps(kwargs)}{weights}; seed {args.seed}; RR success: 3DMatch-like RMSE(src) "
+          "< 0.2 m, KITTI RRE < 1° & RTE < 0.3 m, synthetic-outdoor RRE < 5° & RTE < 2 m")
     for line in summarise(rec.records) + [""] + summarise_negatives(rec.records):
         print(line)
     print("RRE (°) / RTE (m): median over successes; ok / wrong / missed: flagged successful and correct / flagged "

@@ -1,0 +1,50 @@
+"""benchmarks/bench_rotation.py: a checkpoint given with --weights is the model every case runs, and bad
+arguments are one-line errors."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
+import bench_rotation  # noqa: E402
+
+from tests.helpers import room_pair, tiny_checkpoint  # noqa: E402
+
+
+def test_weights_run_every_case_and_are_recorded(tmp_path, monkeypatch, capsys):
+    weights = tiny_checkpoint(tmp_path / "tiny.safetensors")
+    src, ref, T = room_pair(0)
+    case = bench_rotation.Case("synthetic-indoor", 0, 0.0, np.array([0.0, 0.0, 1.0]), src, ref, T)
+    monkeypatch.setattr(bench_rotation, "cases", lambda *a, **k: iter([case]))
+    seen = []
+
+    def run_ours(src, ref, kwargs):
+        seen.append(kwargs)
+        return None, "stand-in", 0.0
+
+    monkeypatch.setattr(bench_rotation, "run_ours", run_ours)
+    out = tmp_path / "runs.jsonl"
+    bench_rotation.main(["--lists", "synthetic-indoor", "--no-baseline", "--weights", str(weights),
+                         "--register-kwargs", '{"rotation_search": false}', "--out", str(out)])
+    assert len(seen) == 1 and seen[0]["rotation_search"] is False
+    assert seen[0]["model"].cfg.backbone.init_dim == 8  # the tiny checkpoint's config, not a shipped model's
+    record = json.loads(out.read_text().splitlines()[0])
+    assert record["weights"] == str(weights) and record["register_kwargs"] == {"rotation_search": False}
+    assert f"weights {weights}" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--weights", "missing.safetensors"], "--weights missing.safetensors: "),
+    (["--config", "indoor-small"], "--config needs --weights"),
+])
+def test_bad_weights_arguments_are_one_line_errors(argv, message, capsys):
+    with pytest.raises(SystemExit) as exc:
+        bench_rotation.main(["--lists", "synthetic-indoor", "--no-baseline", *argv])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert message in err and len(err.strip().splitlines()) == 1
