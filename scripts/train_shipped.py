@@ -24,12 +24,15 @@ def main() -> None:
     p.add_argument("--init", default=None, help="start from these weights (fresh optimiser and schedule)")
     p.add_argument("--resume", action="store_true")
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--workers", type=int, default=0, help="DataLoader workers (default 0: data in the training "
+                   "process, as the shipped models were trained on 2 cores)")
     p.add_argument("--checkpoint-every", type=int, default=100)
     p.add_argument("--max-steps", type=int, default=None)
     args = p.parse_args()
     argv = ["--dataset", f"synthetic-{args.kind}", "--root", args.cache, "--config", args.config or PRESETS[args.kind],
-            "--num-pairs", str(args.num_pairs or NUM_TRAIN_PAIRS[args.kind]), "--out", args.out, "--workers", "0",
-            "--threads", str(args.threads), "--checkpoint-every", str(args.checkpoint_every)]
+            "--num-pairs", str(args.num_pairs or NUM_TRAIN_PAIRS[args.kind]), "--out", args.out,
+            "--workers", str(args.workers), "--threads", str(args.threads),
+            "--checkpoint-every", str(args.checkpoint_every)]
     if args.kind == "outdoor":
         argv += ["--pair-distance", *map(str, OUTDOOR_PAIR_DISTANCE)]
     if args.init:
