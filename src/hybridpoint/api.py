@@ -395,9 +395,9 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
             :mod:`.registration.rotation_search`) until one succeeds, check that success against its rivals, and
             keep the most confident result; ``"on"``: run the whole search plan (at most ``max_passes``); ``"off"`` /
             False: the paper's single pass (the reference's computation exactly). A rotation-invariant model
-            (``backbone.local_frames``) gives the same answer for a turned source, so ``"auto"`` runs one pass. Either way, when the first pass
-            fails and one cloud on its own is degenerate (a plane, a line, a sphere), the result is a failure that
-            says so, without a search. None (default):
+            (``backbone.local_frames``) gives the same answer for a turned source, so ``"auto"`` runs one pass.
+            Either way, when the first pass fails and one cloud on its own is degenerate (a plane, a line, a
+            sphere), the result is a failure that says so, without a search. None (default):
             ``$HYBRIDPOINT_ROTATION_SEARCH``, else ``"auto"``.
         search_space: ``"so3"`` (any rotation; default for indoor models) or ``"yaw"`` (about +z, for
             gravity-aligned LiDAR; default for outdoor models, i.e. an input grid of 10 cm or more).

@@ -508,20 +508,7 @@ class Trainer:
 
     def _truncate_history(self) -> None:
         """Drop history records written after the checkpoint (the crashed run went on past it)."""
-        path = self.out_dir / "history.jsonl"
-        if not path.exists():
-            return
-        kept = []
-        for line in path.read_text().splitlines():
-            try:
-                rec = json.loads(line)
-            except json.JSONDecodeError:  # a line cut by the crash
-                continue
-            if (rec.get("type") == "val" and rec.get("epoch", 0) < self.epoch) or \
-                    (rec.get("type") == "train" and rec.get("step", 0) <= self.global_step):
-                kept.append(line)
-        with atomic_write(path, "w") as f:
-            f.write("".join(k + "\n" for k in kept))
+        truncate_history(self.out_dir, self.global_step, self.epoch)
 
     def _open_logs(self) -> None:
         if not self.is_main:
@@ -572,6 +559,25 @@ def _set_deterministic() -> None:
     torch.use_deterministic_algorithms(True, warn_only=True)
     torch.backends.cudnn.benchmark = False
     torch.backends.cudnn.deterministic = True
+
+
+def truncate_history(out_dir: str | Path, global_step: int, epoch: int) -> None:
+    """Keep only the records of ``out_dir/history.jsonl`` that a checkpoint at ``global_step`` (in ``epoch``) has
+    seen: train records up to that step, validations of earlier epochs; lines cut by a crash are dropped."""
+    path = Path(out_dir) / "history.jsonl"
+    if not path.exists():
+        return
+    kept = []
+    for line in path.read_text().splitlines():
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:  # a line cut by the crash
+            continue
+        if (rec.get("type") == "val" and rec.get("epoch", 0) < epoch) or \
+                (rec.get("type") == "train" and rec.get("step", 0) <= global_step):
+            kept.append(line)
+    with atomic_write(path, "w") as f:
+        f.write("".join(k + "\n" for k in kept))
 
 
 def read_history(out_dir: str | Path, kind: str = "train") -> list[dict]:
