@@ -234,12 +234,35 @@ def _json_default(x: Any) -> Any:
     return str(x)
 
 
+def _variant(record: dict[str, Any]) -> str:
+    """What ran as "ours": the ``--weights`` (or the shipped models) and the register keywords."""
+    kwargs = record.get("register_kwargs") or {}
+    return (f"weights {record['weights']}" if record.get("weights") else "shipped models") + (
+        f", register kwargs {json.dumps(kwargs, sort_keys=True)}" if kwargs else "")
+
+
+def _method_labels(records: list[dict[str, Any]]) -> tuple[dict[str, str], list[str]]:
+    """A label per variant of "ours" ("ours" when there is one; "ours#1", "ours#2", ... and a legend when a
+    summarised file mixes runs of several checkpoints or keywords)."""
+    variants = list(dict.fromkeys(_variant(r) for r in records if r["method"] == "ours"))
+    if len(variants) <= 1:
+        return {v: "ours" for v in variants}, []
+    labels = {v: f"ours#{k}" for k, v in enumerate(variants, 1)}
+    return labels, [f"{labels[v]}: {v}" for v in variants]
+
+
+def _method(record: dict[str, Any], labels: dict[str, str]) -> str:
+    return labels[_variant(record)] if record["method"] == "ours" else record["method"]
+
+
 def summarise(records: list[dict[str, Any]]) -> list[str]:
-    """Table lines: one row per (list, rotation, method) in the order first seen."""
+    """Table lines: one row per (list, rotation, method) in the order first seen; runs of different checkpoints
+    or register keywords are separate methods."""
+    labels, legend = _method_labels(records)
     groups: dict[tuple[str, float, str], list[dict[str, Any]]] = {}
     for r in records:
         if r["section"] == "rotation":
-            groups.setdefault((r["list"], r["angle"], r["method"]), []).append(r)
+            groups.setdefault((r["list"], r["angle"], _method(r, labels)), []).append(r)
     head = (f"{'list':<18}{'rot':>5} {'method':<12}{'n':>4}{'succ':>8}{'RRE':>8}{'RTE':>8}{'s/pair':>8}{'max s':>8}"
             f"{'ok':>5}{'wrong':>6}{'missed':>7}{'passes':>8}")
     lines = [head]
@@ -248,7 +271,7 @@ def summarise(records: list[dict[str, Any]]) -> list[str]:
         secs = [r["seconds"] for r in rs]
         med = lambda k: f"{np.median([r[k] for r in ok]):.2f}" if ok else "-"  # noqa: E731
         rte = f"{np.median([r['rte'] for r in ok]):.3f}" if ok else "-"
-        if method == "ours":
+        if method.startswith("ours"):
             flags = (sum(r["flag"] and r["correct"] for r in rs), sum(r["flag"] and not r["correct"] for r in rs),
                      sum(not r["flag"] and r["correct"] for r in rs))
             passes = [r["passes"] for r in rs if r.get("passes") is not None]
@@ -258,26 +281,31 @@ def summarise(records: list[dict[str, Any]]) -> list[str]:
             flag_cells = f"{'-':>5}{'-':>6}{'-':>7}{'-':>8}"
         lines.append(f"{name:<18}{angle:>4g}° {method:<12}{len(rs):>4}{100 * len(ok) / len(rs):>7.1f}%{med('rre'):>8}"
                      f"{rte:>8}{np.mean(secs):>8.2f}{np.max(secs):>8.2f}" + flag_cells)
-    return lines
+    return lines + legend if len(lines) > 1 else lines
 
 
 def summarise_negatives(records: list[dict[str, Any]]) -> list[str]:
-    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
-    for r in records:
-        if r["section"] == "negatives":
-            groups.setdefault((r["kind"], r["case"]), []).append(r)
-    if not groups:
+    negatives = [r for r in records if r["section"] == "negatives"]
+    labels, legend = _method_labels(negatives)
+    if not negatives:
         return []
-    lines = [f"{'negatives':<28}{'n':>4}{'flagged':>9}{'conf max':>10}{'s/pair':>8}"]
-    total = flagged = 0
-    for (kind, case), rs in groups.items():
-        conf = [r["confidence"] for r in rs if r["confidence"] is not None]
-        n_flag = sum(r["flag"] for r in rs)
-        total, flagged = total + len(rs), flagged + n_flag
-        lines.append(f"{kind + ' ' + case:<28}{len(rs):>4}{n_flag:>9}{(f'{max(conf):.3f}' if conf else '-'):>10}"
-                     f"{np.mean([r['seconds'] for r in rs]):>8.2f}")
-    lines.append(f"{'all':<28}{total:>4}{flagged:>9}  (flagged successful: should be 0)")
-    return lines
+    lines = []
+    for method in dict.fromkeys(_method(r, labels) for r in negatives):
+        groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
+        for r in negatives:
+            if _method(r, labels) == method:
+                groups.setdefault((r["kind"], r["case"]), []).append(r)
+        title = "negatives" + (f" ({method})" if legend else "")
+        lines.append(f"{title:<28}{'n':>4}{'flagged':>9}{'conf max':>10}{'s/pair':>8}")
+        total = flagged = 0
+        for (kind, case), rs in groups.items():
+            conf = [r["confidence"] for r in rs if r["confidence"] is not None]
+            n_flag = sum(r["flag"] for r in rs)
+            total, flagged = total + len(rs), flagged + n_flag
+            lines.append(f"{kind + ' ' + case:<28}{len(rs):>4}{n_flag:>9}"
+                         f"{(f'{max(conf):.3f}' if conf else '-'):>10}{np.mean([r['seconds'] for r in rs]):>8.2f}")
+        lines.append(f"{'all':<28}{total:>4}{flagged:>9}  (flagged successful: should be 0)")
+    return lines + legend
 
 
 # ------------------------------------------------------------------------------------------------ main

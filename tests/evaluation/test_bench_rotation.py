@@ -48,3 +48,35 @@ def test_bad_weights_arguments_are_one_line_errors(argv, message, capsys):
     assert exc.value.code == 2
     err = capsys.readouterr().err
     assert message in err and len(err.strip().splitlines()) == 1
+
+
+def _record(weights, correct, flag, section="rotation"):
+    base = {"section": section, "method": "ours", "correct": correct, "flag": flag, "seconds": 1.0,
+            "confidence": 0.9 if flag else 0.1, "passes": 1, "rre": 1.0, "rte": 0.01, "register_kwargs": {}}
+    if weights:
+        base["weights"] = weights
+    if section == "rotation":
+        return {**base, "list": "3DMatch", "angle": 90.0}
+    return {**base, "kind": "indoor", "case": "planes"}
+
+
+def test_summarize_keeps_runs_of_different_weights_apart(tmp_path, capsys):
+    runs = tmp_path / "runs.jsonl"
+    records = [_record(None, True, True), _record(None, True, True), _record("lrf.safetensors", False, False),
+               _record(None, False, False, "negatives"), _record("lrf.safetensors", False, True, "negatives")]
+    runs.write_text("".join(json.dumps(r) + "\n" for r in records))
+    bench_rotation.main(["--summarize", str(runs)])
+    out = capsys.readouterr().out
+    rows = [line.split() for line in out.splitlines() if line.startswith("3DMatch")]
+    assert [(r[2], r[3], r[4]) for r in rows] == [("ours#1", "2", "100.0%"), ("ours#2", "1", "0.0%")]
+    assert "ours#1: shipped models" in out and "ours#2: weights lrf.safetensors" in out
+    totals = [line.split()[1:3] for line in out.splitlines() if line.startswith("all")]
+    assert totals == [["1", "0"], ["1", "1"]]  # each variant's negatives counted on their own
+
+
+def test_summarize_of_one_run_has_no_legend(tmp_path, capsys):
+    runs = tmp_path / "runs.jsonl"
+    runs.write_text(json.dumps(_record(None, True, True)) + "\n")
+    bench_rotation.main(["--summarize", str(runs)])
+    out = capsys.readouterr().out
+    assert "3DMatch" in out and " ours " in out and "ours#" not in out
