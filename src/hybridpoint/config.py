@@ -80,6 +80,9 @@ class BackboneConfig:
     # centroid), as distance from the normal line and height along it, so the features do not depend on the
     # clouds' orientation (model/kpconv.py: query_normals).
     local_frames: bool = False
+    # Not in the paper: three more input channels, each point's linearity, planarity and scattering over its
+    # level-0 neighbours (model/kpconv.py: local_shape); rotation-invariant like local_frames.
+    shape_features: bool = False
 
 
 @dataclass
@@ -362,6 +365,8 @@ def _presets() -> dict[str, Config]:
     presets["indoor-small-lrf"] = presets["indoor-small"].replace(
         name="indoor-small-lrf", backbone={"local_frames": True},
         train={"augmentation_rotation": 1.0, "augmentation_max_angle": None})
+    presets["indoor-small-lrf-shape"] = presets["indoor-small-lrf"].replace(
+        name="indoor-small-lrf-shape", backbone={"shape_features": True})
     return presets
 
 

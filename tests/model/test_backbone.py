@@ -13,9 +13,10 @@ from hybridpoint.registration.rotation_search import rotate_source
 from tests.helpers import room_pair, tiny_config
 
 
-@pytest.fixture(scope="module")
-def model_and_batch():
-    cfg = tiny_config()
+@pytest.fixture(scope="module", params=[{}, {"local_frames": True, "shape_features": True}],
+                ids=["plain", "invariant"])
+def model_and_batch(request):
+    cfg = tiny_config().replace(backbone=request.param)
     model = create_model(cfg, seed=0).eval()
     src, ref, _ = room_pair(0)
     batch = build_pyramid([ref.astype(np.float32), src.astype(np.float32)], cfg, full_upsampling=False).to_torch()
@@ -102,8 +103,9 @@ def test_the_cache_keeps_what_a_rigid_move_of_the_source_leaves_unchanged(model_
     assert close.float().mean() > 0.999
 
 
-def test_local_frames_make_the_features_independent_of_the_source_orientation():
-    cfg = tiny_config().replace(backbone={"local_frames": True})
+@pytest.mark.parametrize("shape_features", [False, True])
+def test_local_frames_make_the_features_independent_of_the_source_orientation(shape_features):
+    cfg = tiny_config().replace(backbone={"local_frames": True, "shape_features": shape_features})
     model = create_model(cfg, seed=0).eval()
     src, ref, _ = room_pair(0)
     batch = build_pyramid([ref.astype(np.float32), src.astype(np.float32)], cfg, full_upsampling=False).to_torch()
@@ -115,3 +117,22 @@ def test_local_frames_make_the_features_independent_of_the_source_orientation():
     plain = create_model(tiny_config(), seed=0).eval()
     a, b = _backbone(plain, batch)[0], _backbone(plain, turned)[0]
     assert ((a - b).norm(dim=1) / a.norm(dim=1).clamp(min=1e-6)).median() > 1e-2  # a rigid kernel is not
+
+
+def test_shape_features_widen_the_first_kpconv_and_change_its_input():
+    cfg = tiny_config().replace(backbone={"local_frames": True, "shape_features": True})
+    model = create_model(cfg, seed=0).eval()
+    plain = create_model(tiny_config().replace(backbone={"local_frames": True}), seed=0).eval()
+    assert model.backbone.encoder1_1.KPConv.weights.shape[1] == cfg.backbone.input_dim + 3
+    with torch.no_grad():  # the same weights on the ones channel and zeros on the shape channels: the same features
+        for (name, mine), theirs in zip(model.state_dict().items(), plain.state_dict().values()):
+            if mine.shape == theirs.shape:
+                mine.copy_(theirs)
+            else:
+                mine.zero_()[:, :theirs.shape[1]] = theirs
+    src, ref, _ = room_pair(0)
+    batch = build_pyramid([ref.astype(np.float32), src.astype(np.float32)], cfg, full_upsampling=False).to_torch()
+    torch.testing.assert_close(_backbone(model, batch)[0], _backbone(plain, batch)[0])
+    with torch.no_grad():
+        model.backbone.encoder1_1.KPConv.weights[:, 1:] = 1.0
+    assert not torch.allclose(_backbone(model, batch)[0], _backbone(plain, batch)[0])

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from hybridpoint.model.kpconv import GroupNorm, KPConv, NormSplit, norm_split, query_normals
+from hybridpoint.model.kpconv import GroupNorm, KPConv, NormSplit, local_shape, norm_split, query_normals
 from tests.helpers import random_transform
 
 
@@ -166,3 +166,19 @@ def test_local_normals_point_to_the_centre_and_turn_with_the_cloud():
     assert torch.all(n[:, 2].abs() > 0.95) and torch.all((n * towards).sum(1) >= 0)
     R = _rotation(3)
     torch.testing.assert_close(local_normals(rel @ R.T, valid, 5.0, towards @ R.T), n @ R.T, atol=1e-4, rtol=0)
+
+
+def test_local_shape_tells_lines_planes_and_blobs_apart_whatever_their_orientation():
+    g = torch.Generator().manual_seed(4)
+    scales = {"line": [1.0, 0.02, 0.02], "plane": [1.0, 1.0, 0.02], "blob": [1.0, 1.0, 1.0]}
+    valid = torch.ones(40, 300, dtype=torch.bool)
+    valid[:, 250:] = False
+    R = _rotation(5)
+    for column, (name, scale) in enumerate(scales.items()):
+        rel = torch.randn(40, 300, 3, generator=g) * torch.tensor(scale)
+        shape = local_shape(rel, valid, 10.0)  # (40, 3): linearity, planarity, scattering
+        torch.testing.assert_close(shape.sum(1), torch.ones(40))
+        assert torch.all(shape.argmax(1) == column), name
+        torch.testing.assert_close(local_shape(rel @ R.T, valid, 10.0), shape, atol=1e-4, rtol=0)
+    assert torch.equal(local_shape(torch.zeros(2, 5, 3), torch.zeros(2, 5, dtype=torch.bool), 1.0),
+                       torch.zeros(2, 3))  # no neighbours: no shape, no NaN

@@ -10,7 +10,7 @@ import torch.nn as nn
 
 from ..config import BackboneConfig, PyramidConfig
 from .kpconv import (ConvBlock, KPConv, LastUnaryBlock, NormSplit, ResidualBlock, UnaryBlock, nearest_upsample,
-                     norm_split, query_normals)
+                     norm_split, point_shapes, query_normals)
 from .stages import Patches
 
 
@@ -48,7 +48,9 @@ class KPConvFPN(nn.Module):
         r = pyramid.init_radius
         s = cfg.init_sigma
         lf = self.local_frames = cfg.local_frames
-        self.encoder1_1 = ConvBlock(cfg.input_dim, d, k, r, s, gn, local_frames=lf)
+        self.shape_features, self.init_radius = cfg.shape_features, r
+        in_dim = cfg.input_dim + (3 if cfg.shape_features else 0)
+        self.encoder1_1 = ConvBlock(in_dim, d, k, r, s, gn, local_frames=lf)
         self.encoder1_2 = ResidualBlock(d, 2 * d, k, r, s, gn, local_frames=lf)
         for stage in range(2, self.num_stages + 1):
             c_in, c_out = d * 2 ** (stage - 1), d * 2**stage
@@ -129,6 +131,8 @@ class KPConvFPN(nn.Module):
                 return None
             return query_normals(points[lv], supports, indices, centres[lv], block.KPConv.radius)
 
+        if self.shape_features:  # (N0, input_dim) -> (N0, input_dim + 3)
+            feats = torch.cat([feats, point_shapes(points[0], neighbors[0], self.init_radius)], 1)
         n = normals(self.encoder1_1, 0, points[0], neighbors[0])
         x = self.encoder1_1(feats, points[0], points[0], neighbors[0], n)
         x = self.encoder1_2(x, points[0], points[0], neighbors[0], n)

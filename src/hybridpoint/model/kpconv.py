@@ -113,17 +113,44 @@ def _base_disposition(kernel_size: int) -> np.ndarray:
     return _DISPOSITIONS[kernel_size]
 
 
-def local_normals(rel: torch.Tensor, valid: torch.Tensor, radius: float, towards: torch.Tensor) -> torch.Tensor:
-    """(m, 3) unit normals of each query's neighbourhood: the smallest eigenvector of the covariance of its neighbour
-    offsets ``rel`` (m, H, 3), weighted by ``radius - |offset|`` over the ``valid`` (m, H) neighbours, signed to
-    point along ``towards`` (m, 3) (the direction to the query's cloud centre: the inside of a room, the outside
-    of an object). A rotation of the cloud turns them with it."""
+def _local_eigh(rel: torch.Tensor, valid: torch.Tensor, radius: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Eigenvalues (m, 3), ascending, and eigenvectors (m, 3, 3) (columns) of the covariance of each query's
+    neighbour offsets ``rel`` (m, H, 3), weighted by ``radius - |offset|`` over the ``valid`` (m, H) neighbours."""
     w = (radius - rel.norm(dim=-1)).clamp_(min=0.0) * valid  # (m, H)
     cov = torch.einsum("mh,mhi,mhj->mij", w, rel, rel)  # (m, 3, 3)
     eye = torch.eye(3, dtype=rel.dtype, device=rel.device)
-    normal = torch.linalg.eigh(cov + 1e-12 * eye)[1][..., 0]  # (m, 3), smallest eigenvalue first
+    return torch.linalg.eigh(cov + 1e-12 * eye)
+
+
+def local_normals(rel: torch.Tensor, valid: torch.Tensor, radius: float, towards: torch.Tensor) -> torch.Tensor:
+    """(m, 3) unit normals of each query's neighbourhood (:func:`_local_eigh`): the smallest eigenvector, signed
+    to point along ``towards`` (m, 3) (the direction to the query's cloud centre: the inside of a room, the outside
+    of an object). A rotation of the cloud turns them with it."""
+    normal = _local_eigh(rel, valid, radius)[1][..., 0]  # (m, 3), smallest eigenvalue first
     side = (normal * towards).sum(-1, keepdim=True)  # (m, 1)
     return normal * torch.where(side < 0, -1.0, 1.0).to(rel.dtype)
+
+
+def local_shape(rel: torch.Tensor, valid: torch.Tensor, radius: float) -> torch.Tensor:
+    """(m, 3) linearity, planarity and scattering of each query's neighbourhood (:func:`_local_eigh`'s eigenvalues
+    l0 <= l1 <= l2: ``(l2 - l1, l1 - l0, l0) / l2``, each in [0, 1], summing to 1; all 0 for a query without
+    neighbours). They do not change when the cloud turns."""
+    evals = _local_eigh(rel, valid, radius)[0].clamp(min=0.0)  # (m, 3)
+    l0, l1, l2 = evals.unbind(-1)
+    shape = torch.stack([l2 - l1, l1 - l0, l0], -1)  # (m, 3)
+    return torch.where(l2.unsqueeze(-1) > 1e-9, shape / l2.clamp(min=1e-9).unsqueeze(-1), 0.0)
+
+
+def point_shapes(points: torch.Tensor, neighbor_indices: torch.Tensor, radius: float) -> torch.Tensor:
+    """(N, 3) :func:`local_shape` of every point over its (N, H) neighbours (padded with N)."""
+    out = []
+    with torch.no_grad():
+        for start in range(0, len(points), _CHUNK):
+            idx = neighbor_indices[start:start + _CHUNK]  # (m, H)
+            valid = idx < len(points)
+            rel = points[idx.clamp(max=len(points) - 1)] - points[start:start + _CHUNK].unsqueeze(1)  # (m, H, 3)
+            out.append(local_shape(rel, valid, radius))
+    return torch.cat(out, 0) if len(out) != 1 else out[0]
 
 
 def query_normals(q_points: torch.Tensor, s_points: torch.Tensor, neighbor_indices: torch.Tensor,
