@@ -34,6 +34,12 @@ class ReferenceCache:
     embeddings: tuple[torch.Tensor, torch.Tensor] | None = None
 
 
+# The shape channels enter scaled: Adam moves every weight by about the learning rate a step, so a channel's
+# contribution moves with its input's size. Unscaled ([0, 1]), the zero weights of a run extended with them
+# (training/extend.py) reached 0.005 in 450 steps against 0.13 for the constant channel's.
+SHAPE_SCALE = 10.0
+
+
 class KPConvFPN(nn.Module):
     """Encoder stages ``encoder{s}_{1,2,3}`` and decoders ``decoder{s}`` named as in the reference.
 
@@ -132,7 +138,8 @@ class KPConvFPN(nn.Module):
             return query_normals(points[lv], supports, indices, centres[lv], block.KPConv.radius)
 
         if self.shape_features:  # (N0, input_dim) -> (N0, input_dim + 3)
-            feats = torch.cat([feats, point_shapes(points[0], neighbors[0], self.init_radius)], 1)
+            shapes = point_shapes(points[0], neighbors[0], self.init_radius)  # (N0, 3)
+            feats = torch.cat([feats, SHAPE_SCALE * shapes], 1)
         n = normals(self.encoder1_1, 0, points[0], neighbors[0])
         x = self.encoder1_1(feats, points[0], points[0], neighbors[0], n)
         x = self.encoder1_2(x, points[0], points[0], neighbors[0], n)
