@@ -483,17 +483,79 @@ def test_a_room_search_starts_from_the_plane_frame_hypotheses_and_stops_at_its_b
                                 max_passes=1).num_hypotheses == 1
 
 
-def test_auto_runs_one_pass_with_a_rotation_invariant_model(monkeypatch):
-    """A local-frames model answers the same for a turned source, so "auto" does not search even when its first
-    pass fails; "on" still runs the plan the user asked for."""
+def _script_invariant_passes(monkeypatch, confidences: list[float]) -> list[np.ndarray]:
+    """Every pass returns the identity (the real first pass's outputs) and the k-th verdict has confidence
+    ``confidences[k]``; returns the list that receives each pyramid's source cloud."""
+    import hybridpoint.api as api
+    import hybridpoint.data.pyramid as pyramid
+    from hybridpoint.registration import confidence as C
+
+    real_estimate, real_build = api._estimate, pyramid.build_pyramid
+    outputs: list = []
+    clouds: list[np.ndarray] = []
+    verdicts = iter(confidences)
+
+    def scripted(*args, **kwargs):
+        if not outputs:
+            outputs.append(real_estimate(*args, **kwargs))
+        out = outputs[0]
+        return api._Estimate(np.eye(4), out.ref_corr, out.src_corr, out.scores, out.out, "")
+
+    def build(clouds_in, *args, **kwargs):
+        clouds.append(np.array(clouds_in[1]))
+        return real_build(clouds_in, *args, **kwargs)
+
+    def assess(self, *args, **kwargs):
+        c = next(verdicts)
+        return C.Assessment(c, c >= 0.5, "" if c >= 0.5 else "weak", {})
+
+    monkeypatch.setattr(api, "_estimate", scripted)
+    monkeypatch.setattr(pyramid, "build_pyramid", build)
+    monkeypatch.setattr(C.Assessor, "assess", assess)
+    return clouds
+
+
+def test_a_rotation_invariant_model_searches_over_resampled_sources(monkeypatch):
+    """A local-frames model answers the same for the same points turned, so its search registers the source
+    turned by each of RESAMPLE_TURNS and voxelised again (a pyramid of its own), and keeps the most confident
+    estimate, composed back into the source's frame and held to the search bar."""
+    import hybridpoint.api as api
     from hybridpoint.model.checkpoint import create_model
+    from hybridpoint.registration import confidence as C
+    from hybridpoint.registration import rotation_search as rs
     from tests.helpers import tiny_config
 
     model = create_model(tiny_config().replace(backbone={"local_frames": True}), seed=0).eval()
     src, ref, _ = room_pair(0)
-    _script_failing_passes(monkeypatch)
+    clouds = _script_invariant_passes(monkeypatch, [0.2, 0.9, 0.4])
+    result = hybridpoint.register(src, ref, model, rotation_search="auto", refine=None)
+    turns = rs.resample_rotations()
+    assert [e["role"] for e in result.search_log] == ["first"] + ["resample"] * len(turns)
+    np.testing.assert_allclose([e["rotation"] for e in result.search_log[1:]], turns, atol=1e-12)
+    raw, _ = api.model_frame(src, "src", model.cfg)
+    center = raw.mean(axis=0)
+    M = rs.rotation_about(turns[0], center)
+    expected = api.voxelized(np.ascontiguousarray(raw @ turns[0].T + M[:3, 3], dtype=np.float32), model.cfg)
+    np.testing.assert_array_equal(clouds[1], expected)  # the turned source, voxelised again
+    assert len(clouds[1]) != len(clouds[0]) or not np.allclose(clouds[1], clouds[0])
+    np.testing.assert_allclose(result.transformation, M, atol=1e-9)  # identity on the turned source, composed
+    np.testing.assert_allclose(result.search_rotation, turns[0], atol=1e-12)
+    assert result.success and result.confidence == pytest.approx(0.5 + 0.5 * (0.9 - C.SEARCH_BAR) / (1 - C.SEARCH_BAR))
+
+
+def test_a_decisive_first_pass_of_an_invariant_model_is_not_resampled(monkeypatch):
+    from hybridpoint.model.checkpoint import create_model
+    from hybridpoint.registration import rotation_search as rs
+    from tests.helpers import tiny_config
+
+    model = create_model(tiny_config().replace(backbone={"local_frames": True}), seed=0).eval()
+    src, ref, _ = room_pair(0)
+    _script_invariant_passes(monkeypatch, [0.95, 0.3, 0.3, 0.2, 0.3, 0.3, 0.99])
     assert hybridpoint.register(src, ref, model, rotation_search="auto", refine=None).num_hypotheses == 1
-    assert hybridpoint.register(src, ref, model, rotation_search="on", refine=None, max_passes=3).num_hypotheses == 3
+    on = hybridpoint.register(src, ref, model, rotation_search="on", refine=None)
+    assert on.num_hypotheses == 1 + len(rs.RESAMPLE_TURNS) and on.confidence == pytest.approx(0.3)
+    assert hybridpoint.register(src, ref, model, rotation_search="on", refine=None, max_passes=2).num_hypotheses == 2
+    assert hybridpoint.register(src, ref, model, rotation_search="off", refine=None).num_hypotheses == 1
 
 
 @pytest.mark.parametrize("bad", [0, -3, 2.5, True, "24"])

@@ -73,7 +73,7 @@ class RegistrationResult:
         diagnostics: the criterion's inputs (inlier_ratio, num_inliers, inlier_cells, overlap, constraint).
         num_hypotheses: network passes run (1 without rotation search); search_rotation: (3, 3) the rotation
             of the source (about its centroid) under which the chosen estimate was found; search_log: one dict
-            per pass (role: first / follow-up / seed / rival, its source rotation and angle, transform,
+            per pass (role: first / follow-up / seed / rival / resample, its source rotation and angle, transform,
             confidence, success and criterion inputs; rival_margin when a rival capped the confidence).
     """
 
@@ -258,6 +258,15 @@ def prepare_cloud(points: Any, name: str, cfg: Config, voxelize: bool | str = "a
     Returns:
         (N, 3) float32 points for the model and the (3,) float64 offset that was subtracted.
     """
+    pts, offset = model_frame(points, name, cfg, scale)
+    pts32 = np.ascontiguousarray(pts, dtype=np.float32)
+    _check_scale(pts32, name, cfg)
+    return voxelized(pts32, cfg, voxelize), offset
+
+
+def model_frame(points: Any, name: str, cfg: Config, scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """One cloud scaled and, when far from the origin, shifted: (N, 3) points (float64 unless given float32) and
+    the (3,) float64 offset that was subtracted (:func:`prepare_cloud` without the checks and the voxelisation)."""
     _check_scale_value(scale)
     pts = as_points(points, name=name)
     if scale != 1.0:
@@ -268,14 +277,17 @@ def prepare_cloud(points: Any, name: str, cfg: Config, voxelize: bool | str = "a
         coarse = cfg.pyramid.voxel_size(cfg.pyramid.num_stages - 1)
         offset = np.round(pts.mean(axis=0) / coarse) * coarse
         pts = pts - offset
-    pts32 = np.ascontiguousarray(pts, dtype=np.float32)
-    _check_scale(pts32, name, cfg)
+    return pts, offset
+
+
+def voxelized(pts32: np.ndarray, cfg: Config, voxelize: bool | str = "auto") -> np.ndarray:
+    """(N, 3) float32 points grid-subsampled at the model's input voxel: always (``voxelize`` True), never (False)
+    or when that removes more than a fifth of them (``"auto"``)."""
     if voxelize:
-        v = cfg.pyramid.init_voxel_size
-        down, _ = grid_subsample(pts32, np.array([len(pts32)]), v)
+        down, _ = grid_subsample(pts32, np.array([len(pts32)]), cfg.pyramid.init_voxel_size)
         if voxelize != "auto" or len(down) < 0.8 * len(pts32):
-            pts32 = np.ascontiguousarray(down, dtype=np.float32)
-    return pts32, offset
+            return np.ascontiguousarray(down, dtype=np.float32)
+    return pts32
 
 
 _UNIT_GUESSES = ((0.001, "millimetres"), (0.01, "centimetres"))
@@ -395,7 +407,9 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
             :mod:`.registration.rotation_search`) until one succeeds, check that success against its rivals, and
             keep the most confident result; ``"on"``: run the whole search plan (at most ``max_passes``); ``"off"`` /
             False: the paper's single pass (the reference's computation exactly). A rotation-invariant model
-            (``backbone.local_frames``) gives the same answer for a turned source, so ``"auto"`` runs one pass.
+            (``backbone.local_frames``) gives the same answer for the same points turned, so its search registers
+            the source resampled instead: turned by each of ``rotation_search.RESAMPLE_TURNS`` and voxelised
+            again (a full pass each, after a first pass that is not decisive; ``"on"``: always).
             Either way, when the first pass fails and one cloud on its own is degenerate (a plane, a line, a
             sphere), the result is a failure that says so, without a search. None (default):
             ``$HYBRIDPOINT_ROTATION_SEARCH``, else ``"auto"``.
@@ -481,10 +495,25 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
     t0 = time.perf_counter()
     degenerate = None if best_verdict.success else assessor.degenerate(best_verdict)
     timings["assessment"] += time.perf_counter() - t0
+    searching = mode == "on" or (mode == "auto" and best_verdict.confidence < rs.DECISIVE)
     if degenerate is not None:  # a plane, a line, a sphere: no rotation can help
         best_verdict = degenerate
-    elif mode == "on" or (mode == "auto" and best_verdict.confidence < rs.DECISIVE
-                          and not cfg.backbone.local_frames):  # an invariant model answers the same turned
+    elif searching and cfg.backbone.local_frames:  # an invariant model answers the same turned: resample instead
+        raw, _ = model_frame(src, "src", cfg, scale)
+        center = raw.mean(axis=0)
+        for R in rs.resample_rotations()[:(max_passes or rs.MAX_PASSES) - 1]:
+            t0 = time.perf_counter()
+            M = rs.rotation_about(R, center)
+            turned = voxelized(np.ascontiguousarray(raw @ R.T + M[:3, 3], dtype=np.float32), cfg, voxelize)
+            resampled = build_pyramid([ref_pts, turned], cfg, neighbor_limits=neighbor_limits, full_upsampling=False)
+            timings["preprocess"] += time.perf_counter() - t0
+            estimate = _estimate(model, resampled.to_torch(dev), timings, num_correspondences, estimator,
+                                 ransac_iterations, seed).composed(M)
+            verdict = found_by_search(assess(estimate))
+            log.append(_log_entry(R, estimate, verdict, "resample"))
+            if verdict.confidence > best_verdict.confidence:
+                best, best_verdict = estimate, verdict
+    elif searching:
         center = src_pts.astype(np.float64).mean(axis=0)
         planes = _plane_hypotheses(ref_pts, src_pts, cfg, timings) if space == "so3" else None
         if space == "yaw":

@@ -168,3 +168,15 @@ def test_check_only_can_limit_the_rivals_follow_ups():
     assert np.allclose(plan.next(), _about_z(200.0)) and plan.role == "follow-up"
     plan.follow(_about_z(230.0))  # a second follow-up of the rival exceeds the limit
     assert plan.next() is None
+
+
+def test_resample_rotations_are_the_listed_turns():
+    from hybridpoint.registration.metrics import relative_rotation_error
+
+    turns = rs.resample_rotations()
+    assert len(turns) == len(rs.RESAMPLE_TURNS)
+    for R, (axis, degrees) in zip(turns, rs.RESAMPLE_TURNS):
+        np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+        assert np.linalg.det(R) == pytest.approx(1.0)
+        assert relative_rotation_error(np.eye(3), R) == pytest.approx(degrees)
+        np.testing.assert_allclose(R @ np.asarray(axis), axis, atol=1e-7)  # turns about its axis

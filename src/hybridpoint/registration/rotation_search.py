@@ -26,6 +26,11 @@ those it was trained on. Two things widen that:
 The pyramid (grid levels, neighbours, hybrid nodes) is computed once: radius neighbourhoods and ISS saliency do
 not depend on the orientation, so only the source coordinates are rotated, about the source centroid, before
 the network runs again.
+
+A rotation-invariant model (``backbone.local_frames``) answers the same for the same points turned, so none of
+the above helps it. What still changes its answer is the sampling: a turned scan falls on another voxel grid,
+and its nodes and normals differ a little. So for such a model the search registers the source turned by each of
+``RESAMPLE_TURNS`` and voxelised again (:func:`resample_rotations`), with the same higher bar.
 """
 
 from __future__ import annotations
@@ -48,6 +53,13 @@ MAX_PASSES = 48  # network passes a search may run (the first one included)
 # to 48 (right on none; benchmarks/bench_search_budget.py prints these).
 PLANE_MAX_PASSES = 24
 RANKED_YAW_SEEDS = 4  # yaw search: the best-overlapping turns tried before the 45° steps
+# Invariant models: (axis, degrees) of the turns whose resampled sources are registered after a first pass that is
+# not decisive. Chosen on synthetic rooms with the indoor-lrf stage's step 3,000 (seed 9600, 40 cases, each pass
+# scored on its own resampled points): one pass was right on 36, with the first turn 39, with both 40, and a third
+# and fourth turn added nothing. As built (every pass scored on the same source points) the default call was right
+# on 39 and flagged 35 (one pass: 36 / 33), 42 / 40 with one wrong flag on 48 pairs of 30-60 % overlap (38 / 37 / 2),
+# 15 / 3 on 48 of 10-30 % (the same), and flagged none of 60 synthetic negatives (highest 0.46).
+RESAMPLE_TURNS = (((-0.59405032, -0.22088673, 0.77350713), 60.0), ((0.17579642, 0.83399293, 0.52302143), 100.0))
 
 
 def normalize_mode(rotation_search: Any) -> str:
@@ -132,6 +144,12 @@ def yaw_hypotheses(step_degrees: float = 45.0) -> list[np.ndarray]:
     """(3, 3) rotations about +z by multiples of ``step_degrees`` (identity excluded), farthest first."""
     angles = np.arange(step_degrees, 360.0 - 1e-9, step_degrees)
     return _farthest_first([Rotation.from_euler("z", a, degrees=True).as_matrix() for a in angles])
+
+
+def resample_rotations() -> list[np.ndarray]:
+    """(3, 3) rotations of ``RESAMPLE_TURNS``, in order."""
+    return [Rotation.from_rotvec(np.asarray(axis) / np.linalg.norm(axis) * np.radians(degrees)).as_matrix()
+            for axis, degrees in RESAMPLE_TURNS]
 
 
 def rotation_about(R: np.ndarray, center: np.ndarray) -> np.ndarray:
