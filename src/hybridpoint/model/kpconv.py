@@ -141,31 +141,31 @@ def local_shape(rel: torch.Tensor, valid: torch.Tensor, radius: float) -> torch.
     return torch.where(l2.unsqueeze(-1) > 1e-9, shape / l2.clamp(min=1e-9).unsqueeze(-1), 0.0)
 
 
-def point_shapes(points: torch.Tensor, neighbor_indices: torch.Tensor, radius: float) -> torch.Tensor:
-    """(N, 3) :func:`local_shape` of every point over its (N, H) neighbours (padded with N)."""
+def _per_chunk(fn, q_points: torch.Tensor, s_points: torch.Tensor, neighbor_indices: torch.Tensor) -> torch.Tensor:
+    """``fn(rows, rel, valid)`` over chunks of ``_CHUNK`` queries, concatenated: ``rows`` the chunk's query slice,
+    ``rel`` (m, H, 3) its neighbour offsets from the (M, 3) queries among the supports (``neighbor_indices``
+    (M, H), padded with N), ``valid`` (m, H) which are real neighbours."""
     out = []
     with torch.no_grad():
-        for start in range(0, len(points), _CHUNK):
-            idx = neighbor_indices[start:start + _CHUNK]  # (m, H)
-            valid = idx < len(points)
-            rel = points[idx.clamp(max=len(points) - 1)] - points[start:start + _CHUNK].unsqueeze(1)  # (m, H, 3)
-            out.append(local_shape(rel, valid, radius))
+        for start in range(0, len(q_points), _CHUNK):
+            rows = slice(start, start + _CHUNK)
+            idx = neighbor_indices[rows]  # (m, H)
+            rel = s_points[idx.clamp(max=len(s_points) - 1)] - q_points[rows].unsqueeze(1)  # (m, H, 3)
+            out.append(fn(rows, rel, idx < len(s_points)))
     return torch.cat(out, 0) if len(out) != 1 else out[0]
+
+
+def point_shapes(points: torch.Tensor, neighbor_indices: torch.Tensor, radius: float) -> torch.Tensor:
+    """(N, 3) :func:`local_shape` of every point over its (N, H) neighbours (padded with N)."""
+    return _per_chunk(lambda rows, rel, valid: local_shape(rel, valid, radius), points, points, neighbor_indices)
 
 
 def query_normals(q_points: torch.Tensor, s_points: torch.Tensor, neighbor_indices: torch.Tensor,
                   centres: torch.Tensor, radius: float) -> torch.Tensor:
     """(M, 3) :func:`local_normals` of the (M, 3) queries over their supports (``neighbor_indices`` (M, H), padded
     with N), each signed towards its cloud's centre in ``centres`` (M, 3)."""
-    out = []
-    with torch.no_grad():
-        for start in range(0, len(q_points), _CHUNK):
-            idx = neighbor_indices[start:start + _CHUNK]  # (m, H)
-            queries = q_points[start:start + _CHUNK]
-            valid = idx < len(s_points)
-            rel = s_points[idx.clamp(max=len(s_points) - 1)] - queries.unsqueeze(1)  # (m, H, 3)
-            out.append(local_normals(rel, valid, radius, centres[start:start + _CHUNK] - queries))
-    return torch.cat(out, 0) if len(out) != 1 else out[0]
+    return _per_chunk(lambda rows, rel, valid: local_normals(rel, valid, radius, centres[rows] - q_points[rows]),
+                      q_points, s_points, neighbor_indices)
 
 
 class KPConv(nn.Module):
