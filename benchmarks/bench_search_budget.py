@@ -3,7 +3,7 @@ log every pass, then replay the search's choice for smaller budgets.
 
 A search's k-th pass does not depend on the budget (the budget only stops the plan), so the answer, flag and time
 with a budget N are those of the first N passes of the logged run, through the same choice of the most confident
-pass and the same rival cap (``api._against_rivals``). The replay is checked against the logged run itself.
+pass and the same rival cap (``search.against_rivals``). The replay is checked against the logged run itself.
 
 Lists: ``synthetic-indoor`` (held-out rooms, seed 9000, 30-100 % overlap), ``synthetic-lo`` (held-out rooms of
 10-30 % overlap, seed 9300, never trained on), ``negatives`` (the indoor synthetic negatives), and, to evaluate
@@ -64,13 +64,13 @@ def run(args) -> list[dict]:
     """Every case through ``hybridpoint.register`` with the larger budget; one record per case, appended to the
     log as it completes."""
     import hybridpoint
-    from hybridpoint import api
+    from hybridpoint import api, search
     from hybridpoint.registration import rotation_search as rs
     from hybridpoint.registration.confidence import confidence_from_features
 
     rs.PLANE_MAX_PASSES = args.budget
     rs.MAX_PASSES = max(rs.MAX_PASSES, args.budget)
-    logged = api._log_entry
+    logged = search.log_entry
 
     def log_entry(R, estimate, verdict, role):  # what the replay needs, in the model frame
         entry = logged(R, estimate, verdict, role)
@@ -79,7 +79,7 @@ def run(args) -> list[dict]:
                 "model_transform": estimate.transform.tolist(), "centroid": centroid.tolist(),
                 "clock": time.perf_counter()}
 
-    api._log_entry = log_entry
+    search.log_entry = log_entry
     success = {**B.SUCCESS, "synthetic-lo": B._rmse_ok}
     records = []
     with open(args.log, "a") as log:
@@ -109,7 +109,7 @@ FEATURES = ("inlier_ratio", "num_inliers", "inlier_cells", "overlap", "constrain
 
 def replay(passes: list[dict], budget: int, radius: float):
     """(index of the chosen pass, its Assessment) when the search stops after ``budget`` passes."""
-    from hybridpoint.api import _against_rivals
+    from hybridpoint.search import against_rivals
     from hybridpoint.registration.confidence import Assessment
 
     kept = passes[:budget]
@@ -123,11 +123,11 @@ def replay(passes: list[dict], budget: int, radius: float):
         return best, verdict
     estimates = [_Logged(p) for p in kept]
     candidates = [(e, None, p["raw"]) for e, p in zip(estimates, kept)]
-    return best, _against_rivals(estimates[best], verdict, b["raw"], candidates, radius)
+    return best, against_rivals(estimates[best], verdict, b["raw"], candidates, radius)
 
 
 class _Logged:
-    """A logged pass as ``_against_rivals`` reads an estimate: its transform and correspondences' centroid."""
+    """A logged pass as ``against_rivals`` reads an estimate: its transform and correspondences' centroid."""
 
     def __init__(self, entry: dict):
         self.transform = np.asarray(entry["model_transform"])

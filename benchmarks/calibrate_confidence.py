@@ -92,7 +92,8 @@ def collect(args: argparse.Namespace) -> None:
                 row = {k: entry[k] for k in ("role", "angle", "confidence", "inlier_ratio", "num_inliers",
                                               "inlier_cells", "overlap", "constraint")}
                 row.update(kind=args.kind, case=case, turn=angle, hypothesis_angle=row.pop("angle"), correct=ok,
-                           negative=T_gt is None)
+                           negative=T_gt is None, transform=np.round(T, 6).tolist(),
+                           rmse=None if T_gt is None else float(rmse_src(src, T_gt, T)))
                 row["angle"] = angle
                 f.write(json.dumps(row) + "\n")
             f.flush()

@@ -104,3 +104,15 @@ def assert_one_line_error(proc, *needles):
     assert len(lines) == 1, proc.stderr
     for needle in needles:
         assert needle in lines[0], lines[0]
+
+
+def estimate_at(degrees: float, points: np.ndarray):
+    """A scripted search pass: the ``search.Estimate`` of a turn by ``degrees`` about z (about the points'
+    centroid), with the turned points as its correspondences."""
+    from scipy.spatial.transform import Rotation
+
+    from hybridpoint.registration.rotation_search import rotation_about
+    from hybridpoint.search import Estimate
+
+    T = rotation_about(Rotation.from_euler("z", degrees, degrees=True).as_matrix(), points.mean(axis=0))
+    return Estimate(T, points @ T[:3, :3].T + T[:3, 3], points, np.ones(len(points)), None, "")

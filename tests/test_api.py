@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import numpy as np
@@ -9,11 +10,13 @@ import pytest
 import torch
 
 import hybridpoint
+import hybridpoint.api as api
+import hybridpoint.search as search
 from hybridpoint.errors import CheckpointError, ConfigError, FileFormatError, PointCloudError
 from hybridpoint.model.checkpoint import load_checkpoint
 from hybridpoint.data.io import read_points
 from tests.conftest import PARITY, REPO, require
-from tests.helpers import room_cloud, room_pair, tiny_checkpoint
+from tests.helpers import estimate_at, room_cloud, room_pair, tiny_checkpoint
 
 SAMPLES = REPO / "samples"
 
@@ -357,60 +360,14 @@ def test_devices_the_machine_lacks_are_config_errors():
             hybridpoint.load_model(device="cuda:7")
 
 
-def _estimate_at(degrees: float, points: np.ndarray):
-    from hybridpoint.api import _Estimate
-    from hybridpoint.registration.rotation_search import rotation_about
-    from scipy.spatial.transform import Rotation
-
-    T = rotation_about(Rotation.from_euler("z", degrees, degrees=True).as_matrix(), points.mean(axis=0))
-    return _Estimate(T, points @ T[:3, :3].T + T[:3, 3], points, np.ones(len(points)), None, "")
-
-
-@pytest.mark.parametrize("rival_confidence, success", [(0.66, False), (0.2, True)])
-def test_a_search_answer_is_judged_against_its_distinct_rivals(rival_confidence, success):
-    """Two passes 180° apart that fit about as well (a symmetric room): the answer is ambiguous, not a success;
-    a same-place pass (3° away) is no rival."""
-    from hybridpoint.api import _against_rivals
-    from hybridpoint.registration.confidence import Assessment
-
-    pts = np.random.default_rng(0).uniform(-2, 2, (200, 3))
-    best, same, flipped = _estimate_at(10.0, pts), _estimate_at(13.0, pts), _estimate_at(190.0, pts)
-    verdict = Assessment(0.72, True, "", {})
-    candidates = [(best, verdict, 0.72), (same, Assessment(0.71, True, "", {}), 0.71),
-                  (flipped, Assessment(rival_confidence, rival_confidence >= 0.5, "", {}), rival_confidence)]
-    out = _against_rivals(best, verdict, 0.72, candidates, acceptance_radius=0.1)
-    assert out.success is success and (out.confidence >= 0.5) is success
-    if not success:
-        assert out.failure_reason.startswith("ambiguous") and "180°" in out.failure_reason
-    else:
-        assert out is verdict
-
-
-def test_a_first_pass_and_a_search_rival_are_compared_before_the_search_bar():
-    """A first pass at 0.64 and a half-turned search pass at 0.60 fit about as well: a tie, though the search
-    bar puts the rival at 0.46 on the single-pass scale (synthetic unrelated rooms did exactly this)."""
-    from hybridpoint.api import _against_rivals
-    from hybridpoint.registration.confidence import Assessment, found_by_search
-
-    pts = np.random.default_rng(0).uniform(-2, 2, (200, 3))
-    first, flipped = _estimate_at(0.0, pts), _estimate_at(178.0, pts)
-    verdict = Assessment(0.64, True, "", {})
-    rival = Assessment(0.60, True, "", {})
-    assert found_by_search(rival).confidence < 0.64 - 0.15  # on the mapped scale it would not be a rival
-    out = _against_rivals(first, verdict, 0.64, [(first, verdict, 0.64), (flipped, found_by_search(rival), 0.60)],
-                          acceptance_radius=0.1)
-    assert not out.success and "178°" in out.failure_reason and "0.60 against 0.64" in out.failure_reason
-
-
 def test_a_search_success_is_checked_for_rivals_even_when_decisive(tiny_model, monkeypatch):
     """Scripted passes: a failed first pass, then a seed whose raw confidence 0.97 would have ended the search.
     The rival check still runs, finds a distinct fit as good (a symmetric twin) and the answer is ambiguous."""
-    import hybridpoint.api as api
     from hybridpoint.registration import confidence as C
 
     src, ref, _ = room_pair(0)
     pts = np.random.default_rng(0).uniform(-2, 2, (200, 3))
-    real = api._estimate
+    real = search.estimate
     passes = iter([0.0, 100.0, 230.0] + [100.0] * 60)  # each pass's estimate: a turn about z (degrees)
     verdicts = iter([C.Assessment(0.02, False, "weak", {}), C.Assessment(0.97, True, "", {}),
                      C.Assessment(0.96, True, "", {})] + [C.Assessment(0.1, False, "weak", {})] * 60)
@@ -420,12 +377,12 @@ def test_a_search_success_is_checked_for_rivals_even_when_decisive(tiny_model, m
     def scripted(*args, **kwargs):
         if not outputs:  # one real pass: the network's outputs, for the result's node fields
             outputs.append(real(*args, **kwargs).out)
-        estimate = _estimate_at(next(passes), pts)
+        estimate = estimate_at(next(passes), pts)
         estimate.out = outputs[0]
         return estimate
 
-    monkeypatch.setattr(api, "_estimate", scripted)
-    monkeypatch.setattr(api._Estimate, "composed", lambda self, M: self)  # estimates as scripted
+    monkeypatch.setattr(search, "estimate", scripted)
+    monkeypatch.setattr(search.Estimate, "composed", lambda self, M: self)  # estimates as scripted
     monkeypatch.setattr(C.Assessor, "assess", lambda self, *a, **k: next(verdicts))
     result = hybridpoint.register(src, ref, tiny_model, rotation_search="auto", refine=None)
     roles = [e["role"] for e in result.search_log]
@@ -437,10 +394,9 @@ def test_a_search_success_is_checked_for_rivals_even_when_decisive(tiny_model, m
 def _script_failing_passes(monkeypatch, first_degrees: float | None = None) -> None:
     """Every network pass fails ("no agreement") and every verdict is 0, except that with ``first_degrees`` the
     first pass ends at that turn about z (not failed). One real pass supplies the outputs the result needs."""
-    import hybridpoint.api as api
     from hybridpoint.registration import confidence as C
 
-    real = api._estimate
+    real = search.estimate
     outputs: list = []
 
     def scripted(*args, **kwargs):
@@ -449,19 +405,18 @@ def _script_failing_passes(monkeypatch, first_degrees: float | None = None) -> N
             outputs.append(real(*args, **kwargs))
         out = outputs[0]
         if first and first_degrees is not None:
-            estimate = _estimate_at(first_degrees, out.src_corr)
+            estimate = estimate_at(first_degrees, out.src_corr)
             estimate.out = out.out
             return estimate
-        return api._Estimate(np.eye(4), out.ref_corr, out.src_corr, out.scores, out.out, "no agreement")
+        return search.Estimate(np.eye(4), out.ref_corr, out.src_corr, out.scores, out.out, "no agreement")
 
-    monkeypatch.setattr(api, "_estimate", scripted)
+    monkeypatch.setattr(search, "estimate", scripted)
     monkeypatch.setattr(C.Assessor, "assess", lambda self, *a, **k: C.Assessment(0.0, False, "weak", {}))
 
 
 def test_a_room_search_starts_from_the_plane_frame_hypotheses_and_stops_at_its_budget(tiny_model, monkeypatch):
     """Scripted failing passes on a room pair: the first seed is the best-overlap plane-frame rotation, every
     seed follows the plane hypotheses' order, and a search that never succeeds stops at PLANE_MAX_PASSES."""
-    import hybridpoint.api as api
     from hybridpoint.registration import rotation_search as rs
 
     src, ref, _ = room_pair(0)
@@ -469,7 +424,7 @@ def test_a_room_search_starts_from_the_plane_frame_hypotheses_and_stops_at_its_b
     result = hybridpoint.register(src, ref, tiny_model, rotation_search="auto", refine=None)
     ref_pts, _ = api.prepare_cloud(ref, "ref", tiny_model.cfg)
     src_pts, _ = api.prepare_cloud(src, "src", tiny_model.cfg)
-    planes = api._plane_hypotheses(ref_pts, src_pts, tiny_model.cfg, {})
+    planes = search.plane_hypotheses(ref_pts, src_pts, tiny_model.cfg, {})
     seeds = [np.asarray(e["rotation"]) for e in result.search_log[1:]]
     assert [e["role"] for e in result.search_log[1:]] == ["seed"] * len(seeds)
     np.testing.assert_allclose(seeds[: len(planes.rotations)], planes.rotations[: len(seeds)], atol=1e-9)
@@ -486,11 +441,10 @@ def test_a_room_search_starts_from_the_plane_frame_hypotheses_and_stops_at_its_b
 def _script_invariant_passes(monkeypatch, confidences: list[float]) -> list[np.ndarray]:
     """Every pass returns the identity (the real first pass's outputs) and the k-th verdict has confidence
     ``confidences[k]``; returns the list that receives each pyramid's source cloud."""
-    import hybridpoint.api as api
     import hybridpoint.data.pyramid as pyramid
     from hybridpoint.registration import confidence as C
 
-    real_estimate, real_build = api._estimate, pyramid.build_pyramid
+    real_estimate, real_build = search.estimate, pyramid.build_pyramid
     outputs: list = []
     clouds: list[np.ndarray] = []
     verdicts = iter(confidences)
@@ -499,7 +453,7 @@ def _script_invariant_passes(monkeypatch, confidences: list[float]) -> list[np.n
         if not outputs:
             outputs.append(real_estimate(*args, **kwargs))
         out = outputs[0]
-        return api._Estimate(np.eye(4), out.ref_corr, out.src_corr, out.scores, out.out, "")
+        return search.Estimate(np.eye(4), out.ref_corr, out.src_corr, out.scores, out.out, "")
 
     def build(clouds_in, *args, **kwargs):
         clouds.append(np.array(clouds_in[1]))
@@ -509,7 +463,7 @@ def _script_invariant_passes(monkeypatch, confidences: list[float]) -> list[np.n
         c = next(verdicts)
         return C.Assessment(c, c >= 0.5, "" if c >= 0.5 else "weak", {})
 
-    monkeypatch.setattr(api, "_estimate", scripted)
+    monkeypatch.setattr(search, "estimate", scripted)
     monkeypatch.setattr(pyramid, "build_pyramid", build)
     monkeypatch.setattr(C.Assessor, "assess", assess)
     return clouds
@@ -519,7 +473,6 @@ def test_a_rotation_invariant_model_searches_over_resampled_sources(monkeypatch)
     """A local-frames model answers the same for the same points turned, so its search registers the source
     turned by each of RESAMPLE_TURNS and voxelised again (a pyramid of its own), and keeps the most confident
     estimate, composed back into the source's frame and held to the search bar."""
-    import hybridpoint.api as api
     from hybridpoint.model.checkpoint import create_model
     from hybridpoint.registration import confidence as C
     from hybridpoint.registration import rotation_search as rs
@@ -565,10 +518,76 @@ def test_max_passes_must_be_a_positive_integer(tiny_model, bad):
         hybridpoint.register(src, ref, tiny_model, max_passes=bad)
 
 
+def _one_second_a_pass(monkeypatch) -> None:
+    """The search clock reads a fake time that each network pass (the scripted ``search.estimate``) moves by 1 s."""
+
+    now, scripted = [0.0], search.estimate
+
+    def timed(*args, **kwargs):
+        now[0] += 1.0
+        return scripted(*args, **kwargs)
+
+    monkeypatch.setattr(search, "estimate", timed)
+    monkeypatch.setattr(search, "_now", lambda: now[0])
+
+
+def test_a_search_stops_before_a_pass_would_end_past_its_time_limit(tiny_model, monkeypatch):
+    """Failing passes of 1 s each: with a 5.5 s limit the fifth pass ends at 5 s and a sixth would end at 6 s, so
+    the search stops at 5 passes and the failure says why; without a limit it runs to its pass budget."""
+    from hybridpoint.registration import rotation_search as rs
+
+    src, ref, _ = room_pair(0)
+    _script_failing_passes(monkeypatch)
+    _one_second_a_pass(monkeypatch)
+    cut = hybridpoint.register(src, ref, tiny_model, rotation_search="auto", refine=None, search_time_limit=5.5)
+    assert cut.num_hypotheses == 5 and not cut.success
+    assert cut.failure_reason.endswith("(the search stopped at search_time_limit after 5 passes)")
+    whole = hybridpoint.register(src, ref, tiny_model, rotation_search="auto", refine=None)
+    assert whole.num_hypotheses == rs.PLANE_MAX_PASSES and "search_time_limit" not in whole.failure_reason
+    assert [e["rotation"] for e in whole.search_log[:5]] == [e["rotation"] for e in cut.search_log]
+    assert hybridpoint.register(src, ref, tiny_model, rotation_search="auto", refine=None,
+                                search_time_limit=0.5).num_hypotheses == 1  # the first pass always runs
+
+
+def test_a_success_whose_rivals_the_time_limit_left_unchecked_is_not_one(tiny_model, monkeypatch):
+    """A failed first pass, then a seed that succeeds: its rival check is what the limit cuts, so the answer is
+    returned but not flagged (a symmetric twin may not have been tried)."""
+    from hybridpoint.registration import confidence as C
+
+    src, ref, _ = room_pair(0)
+    pts = np.random.default_rng(0).uniform(-2, 2, (200, 3))
+    real, outputs = search.estimate, []
+    passes = iter([0.0, 100.0] + [230.0] * 60)
+    verdicts = iter([C.Assessment(0.02, False, "weak", {}), C.Assessment(0.97, True, "", {})]
+                    + [C.Assessment(0.1, False, "weak", {})] * 60)
+
+    def scripted(*args, **kwargs):
+        if not outputs:
+            outputs.append(real(*args, **kwargs).out)
+        estimate = estimate_at(next(passes), pts)
+        estimate.out = outputs[0]
+        return estimate
+
+    monkeypatch.setattr(search, "estimate", scripted)
+    monkeypatch.setattr(search.Estimate, "composed", lambda self, M: self)
+    monkeypatch.setattr(C.Assessor, "assess", lambda self, *a, **k: next(verdicts))
+    _one_second_a_pass(monkeypatch)
+    result = hybridpoint.register(src, ref, tiny_model, rotation_search="auto", refine=None, search_time_limit=2.5)
+    assert [e["role"] for e in result.search_log] == ["first", "seed"]
+    assert not result.success and result.confidence < 0.5 and "rivals were all checked" in result.failure_reason
+    np.testing.assert_allclose(result.transformation, result.search_log[1]["transform"], atol=1e-12)  # the seed's
+
+
+@pytest.mark.parametrize("bad", [0, -1.0, float("nan"), float("inf"), True, "5"])
+def test_search_time_limit_must_be_a_positive_number_of_seconds(tiny_model, bad):
+    src, ref, _ = room_pair(0)
+    with pytest.raises(ConfigError, match="search_time_limit must be a number of seconds > 0"):
+        hybridpoint.register(src, ref, tiny_model, search_time_limit=bad)
+
+
 def test_a_yaw_search_tries_the_best_overlapping_turns_first(tiny_model, monkeypatch):
     """Scripted failing passes, yaw space: the seeds are the RANKED_YAW_SEEDS best-overlapping turns about +z,
     then the 45° steps, each tried once."""
-    import hybridpoint.api as api
     from hybridpoint.registration import rotation_search as rs
 
     src, ref, _ = room_pair(0)
@@ -576,7 +595,7 @@ def test_a_yaw_search_tries_the_best_overlapping_turns_first(tiny_model, monkeyp
     result = hybridpoint.register(src, ref, tiny_model, rotation_search="auto", search_space="yaw", refine=None)
     ref_pts, _ = api.prepare_cloud(ref, "ref", tiny_model.cfg)
     src_pts, _ = api.prepare_cloud(src, "src", tiny_model.cfg)
-    ranked = api._ranked_yaw_turns(ref_pts, src_pts, tiny_model.cfg, {})[:rs.RANKED_YAW_SEEDS]
+    ranked = search.ranked_yaw_turns(ref_pts, src_pts, tiny_model.cfg, {})[:rs.RANKED_YAW_SEEDS]
     expected = [R for k, R in enumerate(ranked) if rs.relative_rotation_error(R, np.eye(3)) >= 8.0
                 and all(rs.relative_rotation_error(R, Q) >= 8.0 for Q in ranked[:k])]
     seeds = [np.asarray(e["rotation"]) for e in result.search_log[1:]]
@@ -590,14 +609,13 @@ def test_a_yaw_search_tries_the_best_overlapping_turns_first(tiny_model, monkeyp
 def test_a_first_pass_that_did_not_succeed_waits_behind_the_best_ranked_seed(tiny_model, monkeypatch):
     """Scripted: the first pass ends 100° about z and fails, every later pass fails. With ranked (yaw) seeds the
     search tries the best-ranked turn first and the first pass's follow-up second."""
-    import hybridpoint.api as api
     from hybridpoint.registration import rotation_search as rs
 
     src, ref, _ = room_pair(0)
     _script_failing_passes(monkeypatch, first_degrees=100.0)
     ref_pts, _ = api.prepare_cloud(ref, "ref", tiny_model.cfg)
     src_pts, _ = api.prepare_cloud(src, "src", tiny_model.cfg)
-    best_ranked = next(R for R in api._ranked_yaw_turns(ref_pts, src_pts, tiny_model.cfg, {})
+    best_ranked = next(R for R in search.ranked_yaw_turns(ref_pts, src_pts, tiny_model.cfg, {})
                        if rs.relative_rotation_error(R, np.eye(3)) >= 8.0)
     result = hybridpoint.register(src, ref, tiny_model, rotation_search="auto", search_space="yaw", refine=None)
     log = result.search_log
@@ -609,7 +627,6 @@ def test_a_first_pass_that_did_not_succeed_waits_behind_the_best_ranked_seed(tin
 def test_search_passes_run_the_backbone_on_the_source_rows_only(tiny_model, monkeypatch):
     """The first pass runs the whole [ref, src] batch (and records the reference's share); every later pass of a
     search runs the source's rows only. The paper's single pass never touches the cache."""
-    import hybridpoint.api as api
     from hybridpoint.model.backbone import KPConvFPN
     from hybridpoint.registration import rotation_search as rs
 
@@ -646,3 +663,29 @@ def test_a_degenerate_cloud_fails_without_a_search(tiny_model, mode):
     assert not result.success and result.num_hypotheses == 1
     assert result.failure_reason.startswith("the source cloud on its own leaves a motion unconstrained")
     assert result.diagnostics["source_constraint"] < 0.005
+
+
+def test_a_refinement_kept_out_is_reported_in_the_result_not_warned(monkeypatch, caplog):
+    """A refined fit worse than the model's is a routine outcome: ``result.refinement`` says so (and the
+    ``hybridpoint`` logger at INFO); no warning reaches a caller registering pairs in a loop."""
+    import logging
+    import warnings
+
+    from hybridpoint.registration import refine as R
+
+    real = R.refine
+
+    def worse(src, ref, transform, d, **kwargs):
+        out = real(src, ref, transform, d, **kwargs)
+        return dataclasses.replace(out, transform=np.asarray(transform, float), accepted=False,
+                                   message="gicp refinement kept out: scripted")
+
+    monkeypatch.setattr(R, "refine", worse)
+    rng = np.random.default_rng(0)
+    ref = rng.uniform(-1, 1, (400, 3))
+    T = np.eye(4)
+    with warnings.catch_warnings(), caplog.at_level(logging.INFO, logger="hybridpoint"):
+        warnings.simplefilter("error")
+        fit = api._fit_and_refine(ref, ref, T, ref[:50], ref[:50], 0.05, "gicp", 0.025, 0.1, {})
+    assert fit["refinement"]["accepted"] is False and "scripted" in fit["refinement"]["message"]
+    assert "kept out: scripted" in caplog.text

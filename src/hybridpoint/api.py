@@ -8,6 +8,7 @@
 
 from __future__ import annotations
 
+import logging
 import os
 import time
 import warnings
@@ -27,8 +28,11 @@ from .model.backbone import ReferenceCache
 from .model.checkpoint import load_checkpoint
 from .model.hybridpoint import HybridPoint
 from .geometry import apply_transform, inverse_transform
-from .registration.metrics import correspondence_inliers, evaluate_registration, relative_rotation_error
+from .registration.metrics import correspondence_inliers, evaluate_registration
 from .runtime import tune_allocator_unless_opted_out
+from . import search as S
+
+logger = logging.getLogger("hybridpoint")
 
 # Coordinates beyond this (in metres) lose float32 precision; such clouds are shifted before the model.
 _CENTER_BEYOND = 1e3
@@ -367,7 +371,7 @@ def _check_scale_value(scale: Any) -> None:
 
 
 def _check_register_options(scale: Any, voxelize: Any, num_correspondences: Any, memory_limit: Any,
-                            max_passes: Any = None) -> None:
+                            max_passes: Any = None, search_time_limit: Any = None) -> None:
     """ConfigError (one line) for option values ``register`` cannot honour."""
     from .data.memory import parse_memory
 
@@ -379,6 +383,10 @@ def _check_register_options(scale: Any, voxelize: Any, num_correspondences: Any,
     for name, value in (("num_correspondences", num_correspondences), ("max_passes", max_passes)):
         if value is not None and (isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1):
             raise ConfigError(f"{name} must be a positive integer or None, got {value!r}")
+    if search_time_limit is not None and (isinstance(search_time_limit, bool)
+                                          or not isinstance(search_time_limit, (int, float, np.integer, np.floating))
+                                          or not np.isfinite(search_time_limit) or search_time_limit <= 0):
+        raise ConfigError(f"search_time_limit must be a number of seconds > 0 or None, got {search_time_limit!r}")
 
 
 def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: str | torch.device | None = None,
@@ -387,7 +395,7 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
              seed: int | None = 0, memory_limit: int | str | None = None,
              max_correspondence_distance: float | None = None, refine: str | None = DEFAULT_REFINE,
              rotation_search: bool | str | None = None, search_space: str | None = None,
-             max_passes: int | None = None) -> RegistrationResult:
+             max_passes: int | None = None, search_time_limit: float | None = None) -> RegistrationResult:
     """Register ``src`` onto ``ref``: the rigid transform that maps src into ref.
 
     Args:
@@ -418,6 +426,10 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
         max_passes: the most network passes a search may run, the first included (default 24 when the clouds'
             plane frames seed it, else 48). More finds more right answers on low-overlap pairs, at ~0.3-0.5 s a
             pass (3DLoMatch mini: 29 right of 55 cases at 24, 33 at 40; ``benchmarks/bench_search_budget.py``).
+        search_time_limit: seconds (wall clock, from the call's start) a search may run: no further pass starts
+            when the last one's duration would take it past the limit (the first pass always runs). Default None:
+            no limit, so the answer does not depend on the machine's speed. With a limit a slower or busier
+            machine runs fewer passes and may give another answer; a failure says when the limit cut the search.
         memory_limit: refuse (PointCloudError) before building anything when the estimated memory exceeds this
             (bytes or e.g. ``"8G"``; ``"off"`` disables); default ``$HYBRIDPOINT_MEMORY_LIMIT``, else 75 % of the
             available memory (see :mod:`hybridpoint.data.memory`).
@@ -436,10 +448,10 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
     """
     from .data.memory import check_memory, check_nodes
     from .data.pyramid import build_pyramid
-    from .registration.confidence import Assessor, found_by_search
+    from .registration.confidence import Assessor
     from .registration import rotation_search as rs
 
-    _check_register_options(scale, voxelize, num_correspondences, memory_limit, max_passes)
+    _check_register_options(scale, voxelize, num_correspondences, memory_limit, max_passes, search_time_limit)
     tune_allocator_unless_opted_out()
     mode = rs.normalize_mode(os.environ.get("HYBRIDPOINT_ROTATION_SEARCH", "auto") if rotation_search is None
                              else rotation_search)
@@ -456,6 +468,7 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
     dev = next(model.parameters()).device
     timings: dict[str, float] = {}
     start = time.perf_counter()
+    clock = S.SearchClock(search_time_limit)
     ref_pts, ref_off = prepare_cloud(ref, "ref", cfg, voxelize, scale)
     src_pts, src_off = prepare_cloud(src, "src", cfg, voxelize, scale)
     check_memory([ref_pts, src_pts], cfg, memory_limit, dev)
@@ -473,187 +486,32 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
     timings["preprocess"] = time.perf_counter() - start
 
     # A search turns only the source: its passes reuse the reference's backbone share of the first pass.
-    reference = ReferenceCache() if mode != "off" else None
-    run = lambda b: _estimate(model, b, timings, num_correspondences, estimator, ransac_iterations, seed,  # noqa
-                              reference)
-    best = run(batch)
     assessor = Assessor(ref_pts, src_pts, 2.0 * cfg.pyramid.init_voxel_size, cfg.fine.acceptance_radius,
                         cfg.pyramid.voxel_size(cfg.pyramid.num_stages - 1))
-
-    def assess(e: _Estimate):
-        t0 = time.perf_counter()
-        verdict = assessor.assess(e.transform, e.ref_corr, e.src_corr, e.failed)
-        timings["assessment"] = timings.get("assessment", 0.0) + time.perf_counter() - t0
-        return verdict
-
-    best_verdict = assess(best)
-    log = [_log_entry(np.eye(3), best, best_verdict, "first")]
-    # (estimate, verdict, confidence before found_by_search): rivals are compared on the criterion's own scale,
-    # so a first pass and a search pass that fit equally well are a tie.
-    best_raw = best_verdict.confidence
-    candidates = [(best, best_verdict, best_raw)]
+    passes = S.Passes(model, timings, num_correspondences, estimator, ransac_iterations, seed,
+                      ReferenceCache() if mode != "off" else None, assessor)
+    first = passes.run(batch)
+    search = S.Search(first, passes.assess(first), clock)
     t0 = time.perf_counter()
-    degenerate = None if best_verdict.success else assessor.degenerate(best_verdict)
+    degenerate = None if search.verdict.success else assessor.degenerate(search.verdict)
     timings["assessment"] += time.perf_counter() - t0
-    searching = mode == "on" or (mode == "auto" and best_verdict.confidence < rs.DECISIVE)
+    searching = mode == "on" or (mode == "auto" and search.verdict.confidence < rs.DECISIVE)
+    clock.begin_search()
     if degenerate is not None:  # a plane, a line, a sphere: no rotation can help
-        best_verdict = degenerate
+        search.verdict = degenerate
     elif searching and cfg.backbone.local_frames:  # an invariant model answers the same turned: resample instead
-        raw, _ = model_frame(src, "src", cfg, scale)
-        center = raw.mean(axis=0)
-        for R in rs.resample_rotations()[:(max_passes or rs.MAX_PASSES) - 1]:
-            t0 = time.perf_counter()
-            M = rs.rotation_about(R, center)
-            turned = voxelized(np.ascontiguousarray(raw @ R.T + M[:3, 3], dtype=np.float32), cfg, voxelize)
-            resampled = build_pyramid([ref_pts, turned], cfg, neighbor_limits=neighbor_limits, full_upsampling=False)
-            timings["preprocess"] += time.perf_counter() - t0
-            estimate = _estimate(model, resampled.to_torch(dev), timings, num_correspondences, estimator,
-                                 ransac_iterations, seed).composed(M)
-            verdict = found_by_search(assess(estimate))
-            log.append(_log_entry(R, estimate, verdict, "resample"))
-            if verdict.confidence > best_verdict.confidence:
-                best, best_verdict = estimate, verdict
+        def resample(turned: np.ndarray) -> dict:
+            clouds = [ref_pts, voxelized(turned, cfg, voxelize)]
+            return build_pyramid(clouds, cfg, neighbor_limits=neighbor_limits, full_upsampling=False).to_torch(dev)
+
+        S.search_resampled(search, passes, model_frame(src, "src", cfg, scale)[0], resample, max_passes)
     elif searching:
-        center = src_pts.astype(np.float64).mean(axis=0)
-        planes = _plane_hypotheses(ref_pts, src_pts, cfg, timings) if space == "so3" else None
-        if space == "yaw":
-            seeds = _ranked_yaw_turns(ref_pts, src_pts, cfg, timings)[:rs.RANKED_YAW_SEEDS] + rs.yaw_hypotheses()
-        else:
-            seeds = (planes.rotations if planes else []) + rs.so3_hypotheses(ref_pts, src_pts)
-        # Ranked seeds (plane frames, yaw overlap) start a few degrees from their answer: one follow-up is enough.
-        ranked = bool(planes) or space == "yaw"
-        plan = rs.SearchPlan(seeds, max_followups=1 if ranked else 3,
-                             max_passes=int(max_passes or (rs.PLANE_MAX_PASSES if planes else rs.MAX_PASSES)))
-        if ranked and not best.failed:
-            # The best-ranked seed is a better bet than where a pass that did not succeed ended up: try it first.
-            plan.defer_followup(best.transform[:3, :3])
-        else:
-            plan.follow(None if best.failed else best.transform[:3, :3])
-        checking = False
-        while True:
-            if mode == "auto" and best_verdict.success and not checking:
-                # A success that is not a decisive first pass: look for a rival before settling.
-                R = best.transform[:3, :3]
-                if planes:
-                    # Plane-frame rivals are exact twins of a symmetric room: no follow-ups needed.
-                    plan.check_only(planes.rivals(R), max_followups=0)
-                else:
-                    plan.check_only(rs.rival_rotations(R, ref_pts, src_pts, space == "yaw"))
-                checking = True
-            if (R := plan.next()) is None:
-                break
-            M = rs.rotation_about(R, center)
-            estimate = run(rs.rotate_source(batch, R, center)).composed(M)
-            raw = assess(estimate)
-            verdict = found_by_search(raw)
-            log.append(_log_entry(R, estimate, verdict, plan.role))
-            candidates.append((estimate, verdict, raw.confidence))
-            if verdict.confidence > best_verdict.confidence:
-                best, best_verdict, best_raw = estimate, verdict, raw.confidence
-            plan.follow(None if estimate.failed else estimate.transform[:3, :3])
-        best_verdict = _against_rivals(best, best_verdict, best_raw, candidates, cfg.fine.acceptance_radius)
-    return _result(best, best_verdict, log, timings, start, cfg, ref_off, src_off, scale, src, ref,
-                   max_correspondence_distance, refine)
+        S.search_turned(search, passes, batch, ref_pts, src_pts, cfg, space, mode, max_passes)
+    return _result(search.best, search.stopped_verdict(), search.log, timings, start, cfg, ref_off, src_off, scale,
+                   src, ref, max_correspondence_distance, refine)
 
 
-def _plane_hypotheses(ref_pts: np.ndarray, src_pts: np.ndarray, cfg: Config, timings: dict):
-    """:func:`.registration.manhattan.plane_hypotheses` at the model's grid (None: no plane frames)."""
-    from .registration import manhattan
-
-    return _at_model_grid(manhattan.plane_hypotheses, "plane_hypotheses", ref_pts, src_pts, cfg, timings)
-
-
-def _ranked_yaw_turns(ref_pts: np.ndarray, src_pts: np.ndarray, cfg: Config, timings: dict) -> list[np.ndarray]:
-    """:func:`.registration.manhattan.ranked_yaw_turns` at the model's grid."""
-    from .registration import manhattan
-
-    return _at_model_grid(manhattan.ranked_yaw_turns, "yaw_hypotheses", ref_pts, src_pts, cfg, timings)
-
-
-def _at_model_grid(hypotheses: Any, key: str, ref_pts: np.ndarray, src_pts: np.ndarray, cfg: Config,
-                   timings: dict) -> Any:
-    """``hypotheses(ref, src, grid, cell)`` with the normals' grid and overlap cell in model input voxels
-    (``manhattan.NORMAL_GRID`` / ``CELL``), timed as ``timings[key]``."""
-    from .registration import manhattan
-
-    t0 = time.perf_counter()
-    v = cfg.pyramid.init_voxel_size
-    out = hypotheses(ref_pts, src_pts, manhattan.NORMAL_GRID * v, manhattan.CELL * v)
-    timings[key] = time.perf_counter() - t0
-    return out
-
-
-def _against_rivals(best: "_Estimate", verdict, best_raw: float, candidates: list, acceptance_radius: float):
-    """``verdict`` capped by the margin of ``best_raw`` (its confidence before ``found_by_search``) over the most
-    confident pass, on the same scale, that reached a distinct solution (rotation ``RIVAL_MIN_DEGREES`` away, or
-    its source centroid moved 3 acceptance radii elsewhere); ``candidates``: (estimate, verdict, raw confidence)."""
-    from .registration import confidence as C
-
-    centroid = best.src_corr.mean(axis=0) if len(best.src_corr) else np.zeros(3)
-    rival, rival_degrees = 0.0, 0.0
-    for estimate, _, raw in candidates:
-        degrees = relative_rotation_error(best.transform, estimate.transform)
-        moved = np.linalg.norm(apply_transform(centroid[None], best.transform)
-                               - apply_transform(centroid[None], estimate.transform))
-        if (degrees >= C.RIVAL_MIN_DEGREES or moved > 3 * acceptance_radius) and raw > rival:
-            rival, rival_degrees = raw, degrees
-    return C.with_rivals(verdict, best_raw - rival, rival_degrees, compared=(rival, best_raw))
-
-
-def _log_entry(R: np.ndarray, estimate: _Estimate, verdict, role: str) -> dict[str, Any]:
-    return {"role": role, "rotation": R.tolist(), "angle": relative_rotation_error(np.eye(3), R),
-            "transform": estimate.transform, "confidence": verdict.confidence, "success": verdict.success,
-            **verdict.features}
-
-
-@dataclass
-class _Estimate:
-    """One pass of the network (model frame): transform src → ref, correspondences, raw outputs."""
-
-    transform: np.ndarray
-    ref_corr: np.ndarray
-    src_corr: np.ndarray
-    scores: np.ndarray
-    out: Any  # the model's PairOutput
-    failed: str
-    search_rotation: np.ndarray = field(default_factory=lambda: np.eye(4))
-
-    def composed(self, M: np.ndarray) -> "_Estimate":
-        """The estimate for the unrotated source when the network saw ``M @ src`` (M (4, 4) rigid)."""
-        M_inv = inverse_transform(M)
-        return _Estimate(self.transform @ M, self.ref_corr, apply_transform(self.src_corr, M_inv), self.scores, self.out,
-                         self.failed, M)
-
-
-def _estimate(model: HybridPoint, batch: dict, timings: dict, num_correspondences: int | None, estimator: str,
-              ransac_iterations: int, seed: int | None, reference: ReferenceCache | None = None) -> _Estimate:
-    cfg = model.cfg
-    with torch.inference_mode():
-        out = model(batch, timings=timings, reference=reference)[0]
-    # The point-to-node partition feeds the node matching: report it there.
-    timings["coarse_matching"] = timings.get("coarse_matching", 0.0) + timings.pop("patches", 0.0)
-    np_ = lambda x: x.detach().cpu().numpy().astype(np.float64)  # noqa: E731
-    ref_corr, src_corr = np_(out.registration.ref_corr_points), np_(out.registration.src_corr_points)
-    scores = out.registration.corr_scores.detach().cpu().numpy()
-    transform = np_(out.registration.transform)
-    failed = out.failed or ""
-    if num_correspondences is not None and len(scores) > num_correspondences:
-        top = np.argsort(-scores, kind="stable")[:num_correspondences]
-        ref_corr, src_corr, scores = ref_corr[top], src_corr[top], scores[top]
-    if estimator == "ransac" and not failed:
-        from .registration.ransac import ransac_registration
-
-        t0 = time.perf_counter()
-        transform, _ = ransac_registration(ref_corr, src_corr, cfg.fine.acceptance_radius, ransac_iterations,
-                                           seed=seed)
-        timings["ransac"] = timings.get("ransac", 0.0) + time.perf_counter() - t0
-    if not np.all(np.isfinite(transform)):
-        transform, failed = np.eye(4), failed or "non-finite transform"
-    return _Estimate(transform, ref_corr, src_corr, scores, out, failed)
-
-
-
-def _result(best: _Estimate, verdict, log: list[dict], timings: dict, start: float, cfg: Config, ref_off: np.ndarray,
+def _result(best: S.Estimate, verdict, log: list[dict], timings: dict, start: float, cfg: Config, ref_off: np.ndarray,
             src_off: np.ndarray, scale: float, src: np.ndarray, ref: np.ndarray,
             max_correspondence_distance: float | None, refine: str | None) -> RegistrationResult:
     """The chosen estimate back in the input frames: undo the per-cloud offsets, then the scale."""
@@ -721,8 +579,8 @@ def _fit_and_refine(src: np.ndarray, ref: np.ndarray, transform: np.ndarray, ref
         outcome = run_refine(src, ref, transform, d, method=refine, voxel_size=grid, ref_tree=ref_tree)
         transform, refinement = outcome.transform, outcome.to_dict()
         timings["refine"] = time.perf_counter() - t0
-        if not outcome.accepted:
-            warnings.warn(outcome.message, stacklevel=4)
+        if not outcome.accepted:  # a routine outcome (result.refinement says so): no warning
+            logger.info(outcome.message)
     fitness, rmse, pairs = evaluate_registration(src, ref, d, transform, ref_tree=ref_tree)
     corr_indices = np.stack([cKDTree(src).query(src_corr)[1], ref_tree.query(ref_corr)[1]], axis=1) \
         if len(src_corr) else np.zeros((0, 2))

@@ -59,6 +59,9 @@ RotationSearchOpt = typer.Option(
 MaxPassesOpt = typer.Option(None, "--max-passes", min=1, help="A rotation search's most network passes, the first "
                             "included (default 24 with plane-frame seeds, else 48); more finds more low-overlap "
                             "pairs, at ~0.3-0.5 s a pass.")
+SearchTimeOpt = typer.Option(None, "--search-time-limit", min=0.001, metavar="SECONDS",
+                             help="Stop a rotation search before a pass would end past this many seconds (default: "
+                             "no limit, so answers do not depend on the machine's speed).")
 RefineOpt = typer.Option("gicp", "--refine", help="Local refinement after the model: gicp (default), icp "
                          "(point-to-plane) or none (the model's transform as is).")
 
@@ -177,6 +180,7 @@ def register(
     estimator: str = typer.Option("lgr", help="lgr (default) or ransac over the same correspondences."),
     rotation_search: Optional[str] = RotationSearchOpt,
     max_passes: Optional[int] = MaxPassesOpt,
+    search_time_limit: Optional[float] = SearchTimeOpt,
     as_json: bool = typer.Option(False, "--json", help="Print a JSON result instead of the matrix."),
     refine: str = RefineOpt,
 ) -> None:
@@ -192,7 +196,8 @@ def register(
     refine_to = _refine(refine)
     net = _model(weights, config, model, device)
     result = run_register(src, ref, net, scale=scale, estimator=estimator, device=device, refine=refine_to,
-                          rotation_search=rotation_search, max_passes=max_passes)
+                          rotation_search=rotation_search, max_passes=max_passes,
+                          search_time_limit=search_time_limit)
     if output is not None:
         _write_transform(output, result)
     if picture is not None:
@@ -427,6 +432,7 @@ def register_many(
     refine: str = RefineOpt,
     rotation_search: Optional[str] = RotationSearchOpt,
     max_passes: Optional[int] = MaxPassesOpt,
+    search_time_limit: Optional[float] = SearchTimeOpt,
 ) -> None:
     """Register many pairs with one model, one JSON line per pair; rerun to resume after an interruption.
 
@@ -448,7 +454,7 @@ def register_many(
         results = Results(output)
         done, retried = results.prepare(rows)
         counts = _run_pairs(rows, results, done, weights, config, model, device, scale, refine_to, rotation_search,
-                            max_passes)
+                            max_passes, search_time_limit)
         if log is not None:
             _write_pairs_log(log, results.records)
     states = _states(results, rows)
@@ -462,7 +468,7 @@ def register_many(
 
 def _run_pairs(rows: list[dict], results: Results, done: set, weights, config, model, device,
                scale: float, refine: str | None = "gicp", rotation_search: str | None = None,
-               max_passes: int | None = None) -> dict[str, int]:
+               max_passes: int | None = None, search_time_limit: float | None = None) -> dict[str, int]:
     from tqdm import tqdm
 
     counts = dict(ok=0, failed=0, errors=0, skipped=0)
@@ -482,7 +488,8 @@ def _run_pairs(rows: list[dict], results: Results, done: set, weights, config, m
     for row in tqdm(todo, desc="pairs", unit="pair", file=sys.stderr, disable=None):
         try:
             result = run_register(row["src"], row["ref"], net, scale=scale, device=device, refine=refine,
-                                  rotation_search=rotation_search, max_passes=max_passes)
+                                  rotation_search=rotation_search, max_passes=max_passes,
+                                  search_time_limit=search_time_limit)
             rec = {"ref": row["ref"], "src": row["src"], **result.to_dict()}
             counts["ok" if result.success else "failed"] += 1
         except HybridPointError as exc:
