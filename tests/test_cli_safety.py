@@ -61,7 +61,7 @@ def test_bad_max_passes_is_one_line(hostile, value):
     assert_one_line_error(proc, "--max-passes", "register --help")
 
 
-@pytest.mark.parametrize("value", ["0", "-2", "soon"])
+@pytest.mark.parametrize("value", ["0", "-2", "soon", "inf", "nan"])
 def test_bad_search_time_limit_is_one_line(hostile, value):
     proc = run("register", hostile / "src.ply", hostile / "ref.ply", "--search-time-limit", value, "--device", "cpu")
     assert_one_line_error(proc, "--search-time-limit", "register --help")

@@ -427,9 +427,12 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
             plane frames seed it, else 48). More finds more right answers on low-overlap pairs, at ~0.3-0.5 s a
             pass (3DLoMatch mini: 29 right of 55 cases at 24, 33 at 40; ``benchmarks/bench_search_budget.py``).
         search_time_limit: seconds (wall clock, from the call's start) a search may run: no further pass starts
-            when the last one's duration would take it past the limit (the first pass always runs). Default None:
-            no limit, so the answer does not depend on the machine's speed. With a limit a slower or busier
-            machine runs fewer passes and may give another answer; a failure says when the limit cut the search.
+            that would end past the limit if it lasted as long as the last one (the first search pass: as long as
+            everything before it). The first pass always runs, and the refinement after the search (~0.1-0.3 s)
+            is not counted. Default None: no limit, so the answer does not depend on the machine's speed. With a
+            limit a slower or busier machine runs fewer passes and may give another answer; a failure says when
+            the limit cut the search, and in ``"auto"`` a success whose rival check it cut is not flagged (in
+            ``"on"`` an answer is judged against the passes that ran, as without a limit).
         memory_limit: refuse (PointCloudError) before building anything when the estimated memory exceeds this
             (bytes or e.g. ``"8G"``; ``"off"`` disables); default ``$HYBRIDPOINT_MEMORY_LIMIT``, else 75 % of the
             available memory (see :mod:`hybridpoint.data.memory`).
@@ -452,6 +455,7 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
     from .registration import rotation_search as rs
 
     _check_register_options(scale, voxelize, num_correspondences, memory_limit, max_passes, search_time_limit)
+    clock = S.SearchClock(search_time_limit)  # from the call's start: reading the files and the model count too
     tune_allocator_unless_opted_out()
     mode = rs.normalize_mode(os.environ.get("HYBRIDPOINT_ROTATION_SEARCH", "auto") if rotation_search is None
                              else rotation_search)
@@ -468,7 +472,6 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
     dev = next(model.parameters()).device
     timings: dict[str, float] = {}
     start = time.perf_counter()
-    clock = S.SearchClock(search_time_limit)
     ref_pts, ref_off = prepare_cloud(ref, "ref", cfg, voxelize, scale)
     src_pts, src_off = prepare_cloud(src, "src", cfg, voxelize, scale)
     check_memory([ref_pts, src_pts], cfg, memory_limit, dev)

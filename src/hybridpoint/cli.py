@@ -12,6 +12,7 @@ from __future__ import annotations
 import csv
 import json
 import logging
+import math
 import os
 import re
 import sys
@@ -59,7 +60,13 @@ RotationSearchOpt = typer.Option(
 MaxPassesOpt = typer.Option(None, "--max-passes", min=1, help="A rotation search's most network passes, the first "
                             "included (default 24 with plane-frame seeds, else 48); more finds more low-overlap "
                             "pairs, at ~0.3-0.5 s a pass.")
-SearchTimeOpt = typer.Option(None, "--search-time-limit", min=0.001, metavar="SECONDS",
+def _finite_seconds(value: Optional[float]) -> Optional[float]:
+    if value is not None and not math.isfinite(value):
+        raise typer.BadParameter(f"must be a finite number of seconds, got {value}")
+    return value
+
+
+SearchTimeOpt = typer.Option(None, "--search-time-limit", min=0.001, metavar="SECONDS", callback=_finite_seconds,
                              help="Stop a rotation search before a pass would end past this many seconds (default: "
                              "no limit, so answers do not depend on the machine's speed).")
 RefineOpt = typer.Option("gicp", "--refine", help="Local refinement after the model: gicp (default), icp "

@@ -169,7 +169,8 @@ class Search:
 def search_turned(s: Search, p: Passes, batch: dict, ref_pts: np.ndarray, src_pts: np.ndarray, cfg: Config,
                   space: str, mode: str, max_passes: int | None) -> None:
     """Register the source turned by the plan's rotations (follow-ups, seeds, then an answer's rivals) until the
-    plan is spent or, in ``auto`` mode, a success has been checked against its rivals."""
+    plan is spent, in ``auto`` mode a success has been checked against its rivals, or the clock's time limit
+    would be passed."""
     center = src_pts.astype(np.float64).mean(axis=0)
     planes = plane_hypotheses(ref_pts, src_pts, cfg, p.timings) if space == "so3" else None
     if space == "yaw":
