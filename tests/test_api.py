@@ -689,3 +689,16 @@ def test_a_refinement_kept_out_is_reported_in_the_result_not_warned(monkeypatch,
         fit = api._fit_and_refine(ref, ref, T, ref[:50], ref[:50], 0.05, "gicp", 0.025, 0.1, {})
     assert fit["refinement"]["accepted"] is False and "scripted" in fit["refinement"]["message"]
     assert "kept out: scripted" in caplog.text
+
+
+def test_a_first_pass_success_with_no_time_left_for_its_rival_check_is_not_flagged(tiny_model, monkeypatch):
+    """A first pass that succeeds but is not decisive (0.7) needs its rival check; with no time left for one pass,
+    "auto" does not flag it, while "on" judges it on the one pass that ran."""
+    from hybridpoint.registration import confidence as C
+
+    src, ref, _ = room_pair(0)
+    monkeypatch.setattr(C.Assessor, "assess", lambda self, *a, **k: C.Assessment(0.7, True, "", {}))
+    auto = hybridpoint.register(src, ref, tiny_model, rotation_search="auto", refine=None, search_time_limit=1e-3)
+    assert auto.num_hypotheses == 1 and not auto.success and "rivals were all checked" in auto.failure_reason
+    on = hybridpoint.register(src, ref, tiny_model, rotation_search="on", refine=None, search_time_limit=1e-3)
+    assert on.num_hypotheses == 1 and on.success and "plane_hypotheses" not in on.timings

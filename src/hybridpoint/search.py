@@ -157,7 +157,8 @@ class Search:
         v = self.verdict
         if not self.clock.stopped:
             return v
-        stop = f"the search stopped at search_time_limit after {len(self.log)} passes"
+        n = len(self.log)
+        stop = f"the search stopped at search_time_limit after {n} pass{'es' if n != 1 else ''}"
         if v.success and self.checking_rivals:
             return Assessment(min(v.confidence, 0.49), False, f"{stop}, before its answer's rivals were all checked",
                               v.features)
@@ -171,6 +172,9 @@ def search_turned(s: Search, p: Passes, batch: dict, ref_pts: np.ndarray, src_pt
     """Register the source turned by the plan's rotations (follow-ups, seeds, then an answer's rivals) until the
     plan is spent, in ``auto`` mode a success has been checked against its rivals, or the clock's time limit
     would be passed."""
+    if s.clock.out_of_time():  # no time for even one pass: skip the seeds' cost too
+        s.checking_rivals = mode == "auto" and s.verdict.success  # a success's rival check is what the limit cut
+        return
     center = src_pts.astype(np.float64).mean(axis=0)
     planes = plane_hypotheses(ref_pts, src_pts, cfg, p.timings) if space == "so3" else None
     if space == "yaw":
