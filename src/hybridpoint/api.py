@@ -263,9 +263,14 @@ def prepare_cloud(points: Any, name: str, cfg: Config, voxelize: bool | str = "a
         (N, 3) float32 points for the model and the (3,) float64 offset that was subtracted.
     """
     pts, offset = model_frame(points, name, cfg, scale)
+    return _model_input(pts, name, cfg, voxelize), offset
+
+
+def _model_input(pts: np.ndarray, name: str, cfg: Config, voxelize: bool | str) -> np.ndarray:
+    """:func:`model_frame` points as the model takes them: float32, checked for scale, voxelised."""
     pts32 = np.ascontiguousarray(pts, dtype=np.float32)
     _check_scale(pts32, name, cfg)
-    return voxelized(pts32, cfg, voxelize), offset
+    return voxelized(pts32, cfg, voxelize)
 
 
 def model_frame(points: Any, name: str, cfg: Config, scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
@@ -473,7 +478,8 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
     timings: dict[str, float] = {}
     start = time.perf_counter()
     ref_pts, ref_off = prepare_cloud(ref, "ref", cfg, voxelize, scale)
-    src_pts, src_off = prepare_cloud(src, "src", cfg, voxelize, scale)
+    src_frame, src_off = model_frame(src, "src", cfg, scale)  # kept: a resampling search turns it
+    src_pts = _model_input(src_frame, "src", cfg, voxelize)
     check_memory([ref_pts, src_pts], cfg, memory_limit, dev)
     if neighbor_limits is None and cfg.pyramid.neighbor_limits is None:
         from .data.pyramid import calibrate_neighbor_limits
@@ -507,7 +513,7 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
             clouds = [ref_pts, voxelized(turned, cfg, voxelize)]
             return build_pyramid(clouds, cfg, neighbor_limits=neighbor_limits, full_upsampling=False).to_torch(dev)
 
-        S.search_resampled(search, passes, model_frame(src, "src", cfg, scale)[0], resample, max_passes)
+        S.search_resampled(search, passes, src_frame, resample, max_passes)
     elif searching:
         S.search_turned(search, passes, batch, ref_pts, src_pts, cfg, space, mode, max_passes)
     return _result(search.best, search.stopped_verdict(), search.log, timings, start, cfg, ref_off, src_off, scale,

@@ -60,6 +60,8 @@ RotationSearchOpt = typer.Option(
 MaxPassesOpt = typer.Option(None, "--max-passes", min=1, help="A rotation search's most network passes, the first "
                             "included (default 24 with plane-frame seeds, else 48); more finds more low-overlap "
                             "pairs, at ~0.3-0.5 s a pass.")
+
+
 def _finite_seconds(value: Optional[float]) -> Optional[float]:
     if value is not None and not math.isfinite(value):
         raise typer.BadParameter(f"must be a finite number of seconds, got {value}")
