@@ -429,7 +429,7 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
         search_space: ``"so3"`` (any rotation; default for indoor models) or ``"yaw"`` (about +z, for
             gravity-aligned LiDAR; default for outdoor models, i.e. an input grid of 10 cm or more).
         max_passes: the most network passes a search may run, the first included (default 24 when the clouds'
-            plane frames seed it, else 48). More finds more right answers on low-overlap pairs, at ~0.3-0.5 s a
+            plane frames seed it, else 48). More finds more right answers on low-overlap pairs, at ~0.15-0.5 s a
             pass (3DLoMatch mini: 29 right of 55 cases at 24, 33 at 40; ``benchmarks/bench_search_budget.py``).
         search_time_limit: seconds (wall clock, from the call's start) a search may run: no further pass starts
             that would end past the limit if it lasted as long as the last one (the first search pass: as long as
