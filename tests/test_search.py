@@ -44,7 +44,8 @@ def test_a_first_pass_and_a_search_rival_are_compared_before_the_search_bar():
 
 
 def test_the_search_clock_stops_before_a_pass_would_end_past_the_limit(monkeypatch):
-    """A pass is taken to last as long as the last one (before the first search pass: everything so far)."""
+    """A pass is taken to last as long as the last one (before the first search pass: everything since the
+    preprocessing began, here since the clock started)."""
     import hybridpoint.search as search
 
     now = [10.0]
@@ -62,3 +63,20 @@ def test_the_search_clock_stops_before_a_pass_would_end_past_the_limit(monkeypat
     unlimited = SearchClock(None)
     now[0] = 1e9
     assert not unlimited.out_of_time()
+
+
+def test_the_first_search_pass_is_estimated_without_reading_and_loading(monkeypatch):
+    """Reading large clouds or loading a model is a one-off cost: it counts towards the limit, but the first search
+    pass is taken to last as long as the preprocessing and the first pass only."""
+    import hybridpoint.search as search
+
+    now = [0.0]
+    monkeypatch.setattr(search, "_now", lambda: now[0])
+    clock = SearchClock(10.0)  # deadline 10
+    now[0] = 6.0
+    clock.begin_preprocessing()  # reading and loading took 6 s
+    now[0] = 7.0
+    clock.begin_search()  # preprocessing and the first pass: 1 s
+    assert clock.pass_seconds == 1.0 and not clock.out_of_time()  # 7 + 1 <= 10 (counting the 6 s: 7 + 7 > 10)
+    now[0] = 9.5
+    assert clock.out_of_time()  # 9.5 + 1 > 10: the reading still counts towards the limit

@@ -433,7 +433,8 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
             pass (3DLoMatch mini: 29 right of 55 cases at 24, 33 at 40; ``benchmarks/bench_search_budget.py``).
         search_time_limit: seconds (wall clock, from the call's start) a search may run: no further pass starts
             that would end past the limit if it lasted as long as the last one (the first search pass: as long as
-            everything before it). The first pass always runs, and the refinement after the search (~0.1-0.3 s)
+            the preprocessing and the first pass; reading the clouds and loading the model count towards the
+            limit but not towards that estimate). The first pass always runs, and the refinement after the search (~0.1-0.3 s)
             is not counted. Default None: no limit, so the answer does not depend on the machine's speed. With a
             limit a slower or busier machine runs fewer passes and may give another answer; a failure says when
             the limit cut the search, and in ``"auto"`` a success whose rival check it cut is not flagged (in
@@ -477,6 +478,7 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
     dev = next(model.parameters()).device
     timings: dict[str, float] = {}
     start = time.perf_counter()
+    clock.begin_preprocessing()
     ref_pts, ref_off = prepare_cloud(ref, "ref", cfg, voxelize, scale)
     src_frame, src_off = model_frame(src, "src", cfg, scale)  # kept: a resampling search turns it
     src_pts = _model_input(src_frame, "src", cfg, voxelize)

@@ -112,10 +112,15 @@ class SearchClock:
         self.deadline = None if limit is None else self.start + float(limit)
         self.last, self.pass_seconds, self.stopped = self.start, 0.0, False
 
-    def begin_search(self) -> None:
-        """The first pass is over: until a search pass is timed, take one to last as long as everything so far."""
+    def begin_preprocessing(self) -> None:
+        """The clouds are read and the model loaded (one-off costs a search pass does not repeat): the estimate of
+        the first search pass starts here."""
         self.last = _now()
-        self.pass_seconds = self.last - self.start
+
+    def begin_search(self) -> None:
+        """The first pass is over: until a search pass is timed, take one to last as long as the preprocessing and
+        the first pass together (a turned or resampled pass repeats at most those)."""
+        self.lap()
 
     def lap(self) -> None:
         now = _now()
