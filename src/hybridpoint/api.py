@@ -434,11 +434,12 @@ def register(src: Any, ref: Any, model: HybridPoint | None = None, *, device: st
         search_time_limit: seconds (wall clock, from the call's start) a search may run: no further pass starts
             that would end past the limit if it lasted as long as the last one (the first search pass: as long as
             the preprocessing and the first pass; reading the clouds and loading the model count towards the
-            limit but not towards that estimate). The first pass always runs, and the refinement after the search (~0.1-0.3 s)
-            is not counted. Default None: no limit, so the answer does not depend on the machine's speed. With a
-            limit a slower or busier machine runs fewer passes and may give another answer; a failure says when
-            the limit cut the search, and in ``"auto"`` a success whose rival check it cut is not flagged (in
-            ``"on"`` an answer is judged against the passes that ran, as without a limit).
+            limit but not towards that estimate). The first pass always runs, and the refinement after the
+            search (~0.1-0.3 s) is not counted. Default None: no limit, so the answer does not depend on the
+            machine's speed. With a limit a slower or busier machine runs fewer passes and may give another
+            answer; a failure says when the limit cut the search, and in ``"auto"`` a success whose rival check
+            it cut is not flagged (in ``"on"`` an answer is judged against the passes that ran, as without a
+            limit).
         memory_limit: refuse (PointCloudError) before building anything when the estimated memory exceeds this
             (bytes or e.g. ``"8G"``; ``"off"`` disables); default ``$HYBRIDPOINT_MEMORY_LIMIT``, else 75 % of the
             available memory (see :mod:`hybridpoint.data.memory`).
