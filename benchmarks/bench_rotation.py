@@ -308,6 +308,42 @@ def summarise_negatives(records: list[dict[str, Any]]) -> list[str]:
     return lines + legend
 
 
+def summarise_ranking(records: list[dict[str, Any]]) -> list[str]:
+    """How well ``confidence`` ranks right answers above wrong ones, in hindsight: per list, how many right answers
+    score above every wrong answer of that list; over all, above every wrong answer and every negative. That is
+    what a threshold chosen on these very results could flag without a wrong flag: a bound on the score, not a
+    setting (the shipped thresholds are chosen on synthetic data only)."""
+    labels, legend = _method_labels([r for r in records if r["method"] == "ours"])
+    lines = []
+    for method in dict.fromkeys(_method(r, labels) for r in records if r["method"] == "ours"):
+        rs = [r for r in records if r["method"] == "ours" and _method(r, labels) == method
+              and r.get("confidence") is not None]
+        rows: dict[str, list[dict[str, Any]]] = {}
+        for r in rs:
+            if r["section"] == "rotation":
+                rows.setdefault(r["list"], []).append(r)
+        rows["all"] = [r for r in rs if r["section"] == "rotation"]
+        if any(r["section"] == "negatives" for r in rs):
+            rows["all + negatives"] = rs
+        title = "confidence ranking, in hindsight" + (f" ({method})" if legend else "")
+        lines.append(f"{title:<36}{'right':>6}{'flagged':>9}{'above every wrong':>19}{'highest wrong':>15}")
+        for name, group in rows.items():
+            right = [r["confidence"] for r in group if r["section"] == "rotation" and r["correct"]]
+            wrong = [r for r in group if not r["correct"]]
+            worst = max(wrong, key=lambda r: r["confidence"], default=None)
+            top = -np.inf if worst is None else worst["confidence"]
+            where = "" if worst is None else (f" ({worst['kind']} {worst['case']})" if worst["section"] == "negatives"
+                                              else f" ({worst['list']} #{worst['index']} {worst['angle']:g}°)")
+            flagged = sum(r["flag"] for r in group if r["section"] == "rotation" and r["correct"])
+            lines.append(f"  {name:<34}{len(right):>6}{flagged:>9}{sum(c > top for c in right):>19}"
+                         f"{(f'{top:.3f}' if worst is not None else '-'):>15}{where}")
+    if lines:
+        lines.append("above every wrong: right answers whose confidence exceeds that of every wrong answer in the row "
+                     "(and of every negative in the last): what a threshold chosen on these results could flag "
+                     "without a wrong flag; a bound on the score's ranking, not a calibration.")
+    return lines + legend
+
+
 # ------------------------------------------------------------------------------------------------ main
 
 
@@ -396,7 +432,7 @@ def main(argv: list[str] | None = None) -> None:
         records = [json.loads(line) for f in args.summarize for line in Path(f).read_text().splitlines()
                    if line.strip()]
         records.sort(key=lambda r: (r["section"], r.get("list", ""), r.get("angle", 0.0), r["method"] != "ours"))
-        print("\n".join(summarise(records) + [""] + summarise_negatives(records)))
+        print("\n".join(summarise(records) + [""] + summarise_negatives(records) + [""] + summarise_ranking(records)))
         return
     for flag, value in (("--limit", args.limit), ("--synthetic-pairs", args.synthetic_pairs),
                         ("--negatives-per-case", args.negatives_per_case), ("--ransac-iterations",
@@ -476,7 +512,8 @@ def main(argv: list[str] | None = None) -> None:
     weights = f"; weights {args.weights}" if args.weights else ""
     print(f"\nregister kwargs: {json.dumps(kwargs)}{weights}; seed {args.seed}; RR success: 3DMatch-like RMSE(src) "
           "< 0.2 m, KITTI RRE < 1° & RTE < 0.3 m, synthetic-outdoor RRE < 5° & RTE < 2 m")
-    for line in summarise(rec.records) + [""] + summarise_negatives(rec.records):
+    records = rec.records
+    for line in summarise(records) + [""] + summarise_negatives(records) + [""] + summarise_ranking(records):
         print(line)
     print("RRE (°) / RTE (m): median over successes; ok / wrong / missed: flagged successful and correct / flagged "
           "but wrong / correct but not flagged; KITTI GT is ICP pseudo GT.")

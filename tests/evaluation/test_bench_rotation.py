@@ -56,7 +56,7 @@ def _record(weights, correct, flag, section="rotation"):
     if weights:
         base["weights"] = weights
     if section == "rotation":
-        return {**base, "list": "3DMatch", "angle": 90.0}
+        return {**base, "list": "3DMatch", "index": 0, "angle": 90.0}
     return {**base, "kind": "indoor", "case": "planes"}
 
 
@@ -80,3 +80,22 @@ def test_summarize_of_one_run_has_no_legend(tmp_path, capsys):
     bench_rotation.main(["--summarize", str(runs)])
     out = capsys.readouterr().out
     assert "3DMatch" in out and " ours " in out and "ours#" not in out
+
+
+def test_ranking_counts_right_answers_above_every_wrong_one(tmp_path, capsys):
+    def rec(correct, confidence, section="rotation"):
+        r = _record(None, correct, confidence >= 0.5, section)
+        return {**r, "confidence": confidence}
+
+    runs = tmp_path / "runs.jsonl"
+    records = [rec(True, 0.9), rec(True, 0.3), rec(True, 0.1), rec(False, 0.2), rec(False, 0.4, "negatives")]
+    runs.write_text("".join(json.dumps(r) + "\n" for r in records))
+    bench_rotation.main(["--summarize", str(runs)])
+    out = capsys.readouterr().out
+    ranking = out[out.index("confidence ranking"):].splitlines()
+    rows = {line[:36].strip(): line[36:].split() for line in ranking[1:4]}
+    # right / flagged / above every wrong / highest wrong: 0.9 and 0.3 beat the wrong answer's 0.2; only 0.9 also
+    # beats the negative's 0.4
+    assert rows["3DMatch"][:4] == ["3", "1", "2", "0.200"]
+    assert rows["all"][:4] == ["3", "1", "2", "0.200"]
+    assert rows["all + negatives"][:4] == ["3", "1", "1", "0.400"] and "indoor planes" in ranking[3]
