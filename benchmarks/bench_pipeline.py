@@ -5,9 +5,13 @@ Cases (each in its own subprocess, so peak RSS is that case's alone):
          (the parity weights: same architecture and size as the released checkpoint).
   kitti  a KITTI-size pair (shared/data/kitti_scans 000000 vs 000001 after a 0.3 m voxel grid) with the full
          official KITTI architecture (random weights; neighbour limits calibrated on the pair).
+  large  the bundled synthetic street pair (samples/street_*.ply) densified to --large-points points a cloud
+         (every point repeated with 2 cm of seeded jitter), through the shipped default call
+         ``hybridpoint.register(src, ref)``: the outdoor model, voxelised, refined and assessed, as a user's
+         dense scans would go (not the parity path).
 
-Usage: python benchmarks/bench_pipeline.py [--repeats 5] [--threads 2] [--cases demo kitti] [--device cpu]
-       [--allocator tuned|default|both]
+Usage: python benchmarks/bench_pipeline.py [--repeats 5] [--threads 2] [--cases demo kitti large] [--device cpu]
+       [--allocator tuned|default|both] [--large-points 2000000]
 ``tuned`` (the default, as the CLI runs): ``hybridpoint.runtime.tune_allocator()`` first; ``both`` prints each.
 Targets (issue 3, 2 threads): demo ≤ 1.5 s median (stretch 1.0 s), ≤ 1 GB; KITTI-size ≤ 6 s, ≤ 2 GB.
 """
@@ -24,10 +28,23 @@ import time
 from pathlib import Path
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
-STAGES = ["preprocess", "backbone", "transformer", "coarse_matching", "fine_matching", "registration", "total"]
+STAGES = ["preprocess", "backbone", "transformer", "coarse_matching", "fine_matching", "registration", "refine",
+          "evaluate", "total"]
+REPO = Path(__file__).resolve().parents[1]
 
 
-def run_case(name: str, repeats: int, threads: int, device: str, allocator: str = "tuned") -> dict:
+def densified(path: Path, points: int, rng):
+    """The (N, 3) cloud at ``path`` with every point repeated to about ``points`` points, 2 cm of Gaussian jitter
+    each (float32)."""
+    from hybridpoint.data.io import read_points
+
+    base = read_points(path)
+    k = max(1, round(points / len(base)))
+    return (base.repeat(k, axis=0) + rng.normal(0.0, 0.02, (len(base) * k, 3))).astype("float32")
+
+
+def run_case(name: str, repeats: int, threads: int, device: str, allocator: str = "tuned",
+             large_points: int = 2_000_000) -> dict:
     import numpy as np
     import torch
 
@@ -42,7 +59,12 @@ def run_case(name: str, repeats: int, threads: int, device: str, allocator: str 
     from hybridpoint.model.checkpoint import create_model, load_checkpoint
 
     torch.set_num_threads(threads)
-    if name == "demo":
+    call = dict(voxelize=False, rotation_search=False)
+    if name == "large":
+        rng = np.random.default_rng(0)
+        ref, src = (densified(REPO / "samples" / f"street_{which}.ply", large_points, rng) for which in ("ref", "src"))
+        model, call = None, {}  # the shipped default call
+    elif name == "demo":
         case = SHARED / "parity" / "hybridpoint_3dmatch"
         model = load_checkpoint(case / "weights.pth.tar", config=case / "config.json")
         inp = np.load(case / "input.npz")
@@ -58,12 +80,15 @@ def run_case(name: str, repeats: int, threads: int, device: str, allocator: str 
         cfg = hybridpoint.get_config("kitti")
         cfg.pyramid.neighbor_limits = calibrate_neighbor_limits([[ref, src]], cfg)
         model = create_model(cfg, seed=0)
-    model = model.to(device).eval()
+    if model is not None:
+        model = model.to(device).eval()
+    else:
+        call["device"] = device
     records = []
     for _ in range(repeats + 1):  # the first run warms up
         start = time.perf_counter()
-        # One pass, as the reference (these random-weight models are never confident, so "auto" would search).
-        result = hybridpoint.register(src, ref, model, voxelize=False, rotation_search=False)
+        # demo, kitti: one pass, as the reference (random-weight models are never confident, so "auto" would search)
+        result = hybridpoint.register(src, ref, model, **call)
         if device.startswith("cuda"):
             torch.cuda.synchronize()
         result.timings["total"] = time.perf_counter() - start
@@ -73,7 +98,8 @@ def run_case(name: str, repeats: int, threads: int, device: str, allocator: str 
     med = {k: statistics.median(r.get(k, 0.0) for r in records) for k in STAGES}
     return {"case": name, "points": [len(ref), len(src)], "median_s": med,
             "min_total_s": min(r["total"] for r in records), "peak_rss_mb": peak_mb, "threads": threads,
-            "repeats": repeats, "num_correspondences": int(len(result.corr_scores))}
+            "repeats": repeats, "num_correspondences": int(len(result.corr_scores)),
+            "success": bool(result.success)}
 
 
 def main() -> None:
@@ -83,10 +109,12 @@ def main() -> None:
     parser.add_argument("--cases", nargs="+", default=["demo", "kitti"])
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--allocator", choices=["tuned", "default", "both"], default="tuned")
+    parser.add_argument("--large-points", type=int, default=2_000_000, help="points a cloud in the large case")
     parser.add_argument("--child", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
-        print(json.dumps(run_case(args.child, args.repeats, args.threads, args.device, args.allocator)))
+        print(json.dumps(run_case(args.child, args.repeats, args.threads, args.device, args.allocator,
+                                  args.large_points)))
         return
     allocators = ["tuned", "default"] if args.allocator == "both" else [args.allocator]
     print(f"{'case':6s} {'alloc':7s} {'points':>15s} " + " ".join(f"{s[:11]:>11s}" for s in STAGES)
@@ -94,7 +122,8 @@ def main() -> None:
     for name in args.cases:
         for alloc in allocators:
             proc = subprocess.run([sys.executable, __file__, "--child", name, "--repeats", str(args.repeats),
-                                   "--threads", str(args.threads), "--device", args.device, "--allocator", alloc],
+                                   "--threads", str(args.threads), "--device", args.device, "--allocator", alloc,
+                                   "--large-points", str(args.large_points)],
                                   capture_output=True, text=True)
             if proc.returncode != 0:
                 print(f"{name}: failed\n{proc.stderr}", file=sys.stderr)

@@ -21,7 +21,7 @@ from scipy.spatial import cKDTree
 import torch
 
 from .config import Config
-from .data.grid import grid_subsample, voxel_keys
+from .data.grid import bounds, grid_subsample, voxel_keys
 from .data.io import as_points
 from .errors import ConfigError, HybridPointError, PointCloudError
 from .model.backbone import ReferenceCache
@@ -241,9 +241,14 @@ _shipped: dict[tuple[str, str], HybridPoint] = {}
 def choose_model(src: Any, ref: Any, scale: float = 1.0) -> str:
     """``"outdoor"`` when the larger cloud spans 30-1000 m (LiDAR scans), else ``"indoor"`` (rooms, objects;
     and millimetre input, which the indoor model's scale check then explains)."""
-    extent = max(float(np.max(p.max(0) - p.min(0))) * abs(scale) if len(p) else 0.0
-                 for p in (as_points(src, "src"), as_points(ref, "ref")))
+    extent = max(_extent(p) * abs(scale) if len(p) else 0.0 for p in (as_points(src, "src"), as_points(ref, "ref")))
     return "outdoor" if OUTDOOR_EXTENT[0] < extent <= OUTDOOR_EXTENT[1] else "indoor"
+
+
+def _extent(points: np.ndarray) -> float:
+    """The longest side of the (N, 3) points' axis-aligned bounding box."""
+    lo, hi = bounds(points)
+    return float(np.max(hi - lo))
 
 
 def shipped_model(name: str, device: str | torch.device | None = None) -> HybridPoint:
@@ -305,7 +310,7 @@ _UNIT_GUESSES = ((0.001, "millimetres"), (0.01, "centimetres"))
 def _check_scale(points: np.ndarray, name: str, cfg: Config) -> None:
     """(N, 3) points in metres for this model? Otherwise say what was seen: a few far outliers, or a whole cloud
     in other units (with the scales whose result fits the model)."""
-    extent = float(np.max(points.max(0) - points.min(0)))
+    extent = _extent(points)
     coarse = cfg.pyramid.voxel_size(cfg.pyramid.num_stages - 1)
     if extent / coarse > 5000:
         raise PointCloudError(_too_large_message(points, name, extent, coarse))
@@ -348,14 +353,14 @@ def _too_large_message(points: np.ndarray, name: str, extent: float, coarse: flo
     margin = float(np.max(high - low))  # the bulk's box grown by its own size: a real scene never reaches past it
     outlier = np.any((points < low - margin) | (points > high + margin), axis=1)
     bulk = points[~outlier]
-    bulk_extent = float(np.max(bulk.max(0) - bulk.min(0))) if len(bulk) else 0.0
+    bulk_extent = _extent(bulk) if len(bulk) else 0.0
     seen = f"{name} spans {extent:.4g} units, {extent / coarse:.0f}× the model's coarsest voxel ({coarse} m)"
     count = int(outlier.sum())
     if count and 0 < bulk_extent <= 5000 * coarse:
         rows = ", ".join(map(str, np.flatnonzero(outlier)[:3].tolist())) + (", ..." if count > 3 else "")
-        return (f"{seen}, but {count} far outlier point{'s make' if count != 1 else ' makes'} that extent (row{'s' * (count != 1)} "
-                f"{rows}): the other points span {bulk_extent:.4g} units, so the units look right; remove the "
-                "outliers")
+        return (f"{seen}, but {count} far outlier point{'s make' if count != 1 else ' makes'} that extent "
+                f"(row{'s' * (count != 1)} {rows}): the other points span {bulk_extent:.4g} units, so the units "
+                "look right; remove the outliers")
     fits = [(u, unit) for u, unit in _UNIT_GUESSES if 2 * coarse <= bulk_extent * u <= OUTDOOR_EXTENT[1]]
     if not fits:
         return (f"{seen}: too large for this model in metres, millimetres or centimetres; crop the scene, or use the "
@@ -593,7 +598,11 @@ def _fit_and_refine(src: np.ndarray, ref: np.ndarray, transform: np.ndarray, ref
         timings["refine"] = time.perf_counter() - t0
         if not outcome.accepted:  # a routine outcome (result.refinement says so): no warning
             logger.info(outcome.message)
-    fitness, rmse, pairs = evaluate_registration(src, ref, d, transform, ref_tree=ref_tree)
+        # refine scored the transform it returns with the same clouds, distance and tree
+        fitness, rmse, pairs = ((outcome.fitness_after, outcome.rmse_after) if outcome.accepted else
+                                (outcome.fitness_before, outcome.rmse_before)) + (outcome.correspondence_set,)
+    else:
+        fitness, rmse, pairs = evaluate_registration(src, ref, d, transform, ref_tree=ref_tree)
     corr_indices = np.stack([cKDTree(src).query(src_corr)[1], ref_tree.query(ref_corr)[1]], axis=1) \
         if len(src_corr) else np.zeros((0, 2))
     inliers = correspondence_inliers(ref_corr, src_corr, transform, acceptance_radius)

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from hybridpoint.data.grid import _BUCKET_COUNTS, grid_subsample, voxel_keys
+from hybridpoint.data.grid import _BUCKET_COUNTS, bounds, grid_subsample, voxel_keys
 from hybridpoint.data.pyramid import center_clouds
 from hybridpoint.errors import ConfigError, PointCloudError
 from tests.conftest import Case
@@ -191,3 +191,12 @@ def test_batch_is_per_cloud_and_errors():
         grid_subsample(a, np.array([400]), 0.2)
     with pytest.raises(PointCloudError):
         grid_subsample(a, np.array([500, 0]), 0.2)
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64, np.int64])
+def test_bounds_are_the_axis_minimum_and_maximum(dtype):
+    points = (np.random.default_rng(0).normal(size=(1001, 3)) * 100).astype(dtype)
+    lo, hi = bounds(points)
+    assert lo.dtype == hi.dtype == dtype
+    np.testing.assert_array_equal(lo, points.min(axis=0))
+    np.testing.assert_array_equal(hi, points.max(axis=0))

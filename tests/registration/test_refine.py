@@ -84,6 +84,23 @@ def test_non_finite_result_is_not_kept(pair, monkeypatch):
     assert not out.accepted and np.all(np.isfinite(out.transform))
 
 
+@pytest.mark.parametrize("worse", [False, True])
+def test_the_correspondence_set_is_that_of_the_returned_transform(pair, monkeypatch, worse):
+    from hybridpoint.registration.metrics import evaluate_registration
+
+    src, ref, T_gt = pair
+    T_init = _rigid([1.0, 0.5, -1.0], [0.02, 0.0, 0.01]) @ T_gt
+    if worse:
+        monkeypatch.setattr(R, "_numpy_refine", lambda s, r, T, d, m, it: (_rigid([0, 0, 30], [1, 0, 0]) @ T, 3))
+    out = R.refine(src, ref, T_init, 0.1, "icp", voxel_size=0.02, backend="numpy")
+    assert out.accepted is not worse
+    fitness, rmse, pairs = evaluate_registration(src, ref, 0.1, out.transform)
+    np.testing.assert_array_equal(out.correspondence_set, pairs)
+    assert len(pairs) > 0
+    kept = (out.fitness_after, out.rmse_after) if out.accepted else (out.fitness_before, out.rmse_before)
+    assert kept == (fitness, rmse)
+
+
 @pytest.mark.parametrize("before,after,kept", [
     ((0.5, 0.02), (0.6, 0.03), True),     # pairs more points: kept even at a higher RMSE
     ((0.5, 0.02), (0.5, 0.01), True),     # same pairs, lower RMSE

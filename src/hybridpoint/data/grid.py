@@ -17,7 +17,7 @@ import numpy as np
 
 from ..errors import ConfigError, PointCloudError
 
-__all__ = ["grid_subsample", "voxel_keys", "GridOrder"]
+__all__ = ["bounds", "grid_subsample", "voxel_keys", "GridOrder"]
 
 GridOrder = Literal["sorted", "reference"]
 
@@ -30,6 +30,19 @@ _BUCKET_COUNTS = np.array(
      1725587117, 3504151727],
     dtype=np.uint64,
 )
+
+
+def bounds(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(N, D) points, N >= 1 -> their per-coordinate minimum and maximum, (D,) each, in the points' dtype
+    (exactly ``points.min(0)`` and ``points.max(0)``).
+
+    Reduced column by column: NumPy reduces a strided column with SIMD but ``axis=0`` of an (N, 3) array about
+    ten times slower (2 M points: 4 ms against 54 ms), and a large cloud is reduced several times per call.
+    """
+    points = np.asarray(points)
+    lo = np.array([points[:, i].min() for i in range(points.shape[1])], dtype=points.dtype)
+    hi = np.array([points[:, i].max() for i in range(points.shape[1])], dtype=points.dtype)
+    return lo, hi
 
 
 def voxel_keys(points: np.ndarray, voxel_size: float) -> np.ndarray:
@@ -45,8 +58,9 @@ def voxel_keys(points: np.ndarray, voxel_size: float) -> np.ndarray:
     """
     v = np.float32(voxel_size)
     inv = np.float32(1.0 / np.float64(v))  # C++: ``1. / voxel_size`` in double, then a float multiply
-    origin = np.floor(points.min(axis=0) * inv) * v
-    extent = np.floor((points.max(axis=0) - origin) / v) + np.float32(1)
+    lo, hi = bounds(points)
+    origin = np.floor(lo * inv) * v
+    extent = np.floor((hi - origin) / v) + np.float32(1)
     # float -> size_t of a negative cell index wraps like int64 -> uint64 on x86-64 (ARCHITECTURE.md §10).
     cells = np.floor((points - origin) / v).astype(np.int64).view(np.uint64)
     nx, ny = (np.uint64(int(e)) for e in extent[:2])

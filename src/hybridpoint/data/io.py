@@ -366,11 +366,11 @@ def validate_points(points: Any, name: str = "points", min_points: int = 3) -> n
         raise PointCloudError(f"{name}: expected shape (N, 3), got {arr.shape}{hint}")
     if arr.shape[0] < min_points:
         raise PointCloudError(f"{name}: has {arr.shape[0]} points, at least {min_points} are needed")
-    bad = int(np.count_nonzero(~np.isfinite(arr).all(axis=1)))
-    if bad:
+    if not np.isfinite(arr).all():  # flat first: counting rows is several times slower on large clouds
+        bad = int(np.count_nonzero(~np.isfinite(arr).all(axis=1)))
         raise PointCloudError(f"{name}: {bad} of {arr.shape[0]} rows contain NaN/Inf; drop them first, "
                               "e.g. points[np.isfinite(points).all(axis=1)]")
-    if arr.shape[0] > 1 and not np.ptp(arr, axis=0).any():
+    if arr.shape[0] > 1 and not (arr != arr[0]).any():
         raise PointCloudError(f"{name}: all {arr.shape[0]} points are identical ({', '.join(map(str, arr[0]))})")
     return np.ascontiguousarray(arr)
 

@@ -23,11 +23,12 @@ clouds as given and keeps the refined one only if it is not worse (see :func:`is
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.spatial import cKDTree
 
+from ..data.grid import bounds
 from ..errors import ConfigError
 from ..geometry import apply_transform
 from .metrics import evaluate_registration
@@ -53,6 +54,8 @@ class Refinement:
             ``max_correspondence_distance`` on the input clouds, for the initial and the refined transform.
         seconds: wall time of the whole refinement including both evaluations.
         message: empty when accepted, else why the initial transform was kept.
+        correspondence_set: (K, 2) int64 ``(src_index, ref_index)`` pairs of ``transform`` at that distance
+            (those of :func:`~.metrics.evaluate_registration`, so a caller need not query them again).
     """
 
     transform: np.ndarray
@@ -67,6 +70,7 @@ class Refinement:
     rmse_after: float
     seconds: float
     message: str = ""
+    correspondence_set: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), dtype=np.int64), repr=False)
 
     def to_dict(self) -> dict:
         return {"method": self.method, "backend": self.backend, "accepted": self.accepted,
@@ -120,7 +124,7 @@ def refine(src: np.ndarray, ref: np.ndarray, T_init: np.ndarray, max_corresponde
     T_init = np.asarray(T_init, dtype=np.float64)
     d = float(max_correspondence_distance)
     tree = ref_tree if ref_tree is not None else cKDTree(ref)
-    fit0, rmse0, _ = evaluate_registration(src, ref, d, T_init, ref_tree=tree)
+    fit0, rmse0, pairs0 = evaluate_registration(src, ref, d, T_init, ref_tree=tree)
     stages = [(coarse * d, 2 * voxel_size if voxel_size else None)] if coarse else []
     T, iterations = T_init.copy(), 0
     for dist, grid in stages + [(d, voxel_size)]:
@@ -131,9 +135,9 @@ def refine(src: np.ndarray, ref: np.ndarray, T_init: np.ndarray, max_corresponde
         T, n = step(src_g, ref_g, T, dist, method, max_iterations)
         iterations += n
     if np.all(np.isfinite(T)):
-        fit1, rmse1, _ = evaluate_registration(src, ref, d, T, ref_tree=tree)
+        fit1, rmse1, pairs1 = evaluate_registration(src, ref, d, T, ref_tree=tree)
     else:
-        fit1, rmse1 = 0.0, float("inf")
+        fit1, rmse1, pairs1 = 0.0, float("inf"), pairs0[:0]
     accepted = bool(np.all(np.isfinite(T)) and is_not_worse(fit0, rmse0, fit1, rmse1))
     message = "" if accepted else (
         f"{method} refinement kept out: fitness {fit1:.4f} / rmse {rmse1:.4g} at {d:g} after it against "
@@ -141,15 +145,16 @@ def refine(src: np.ndarray, ref: np.ndarray, T_init: np.ndarray, max_corresponde
     return Refinement(transform=T if accepted else T_init.copy(), refined_transform=T, accepted=accepted,
                       method=method, backend=backend, iterations=iterations, fitness_before=fit0,
                       rmse_before=rmse0, fitness_after=fit1, rmse_after=rmse1,
-                      seconds=time.perf_counter() - start, message=message)
+                      seconds=time.perf_counter() - start, message=message,
+                      correspondence_set=pairs1 if accepted else pairs0)
 
 
 def _grid(points: np.ndarray, voxel_size: float | None) -> np.ndarray:
     """(N, 3) -> (N', 3) one point (the centroid) per occupied voxel; the input when voxel_size is falsy."""
     if not voxel_size:
         return points
-    keys = np.floor((points - points.min(0)) / voxel_size).astype(np.int64)
-    dims = keys.max(axis=0) + 1
+    keys = np.floor((points - bounds(points)[0]) / voxel_size).astype(np.int64)
+    dims = bounds(keys)[1] + 1
     # One int64 per voxel, in the same lexicographic order as the rows (np.unique(axis=0) sorts 10x slower).
     packed = (keys[:, 0] * dims[1] + keys[:, 1]) * dims[2] + keys[:, 2]
     _, inverse, counts = np.unique(packed, return_inverse=True, return_counts=True)
