@@ -17,12 +17,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy.spatial import cKDTree
 import torch
 
 from .config import Config
 from .data.grid import bounds, grid_subsample, voxel_keys
 from .data.io import as_points
+from .data.neighbors import kd_tree
 from .errors import ConfigError, HybridPointError, PointCloudError
 from .model.backbone import ReferenceCache
 from .model.checkpoint import load_checkpoint
@@ -334,7 +334,7 @@ def _check_density(points: np.ndarray, name: str, cfg: Config, extent: float) ->
     if len(points) < 100 or len(np.unique(voxel_keys(points, SPARSE_CELL * voxel))) <= SPARSE_SHARE * len(points):
         return
     sample = points[np.random.default_rng(0).choice(len(points), min(2000, len(points)), replace=False)]
-    spacing = float(np.median(cKDTree(points).query(sample, k=2)[0][:, 1]))
+    spacing = float(np.median(kd_tree(points).query(sample, k=2)[0][:, 1]))
     # A unit is a plausible guess when it puts the spacing near a shipped model's grid (2.5 cm indoor, 0.3 m outdoor).
     guesses = "; ".join(f"as {unit} its points are {spacing * u:.3g} m apart and it spans {extent * u:.3g} m: pass "
                         f"scale={u:g} (CLI --scale {u:g})" for u, unit in _UNIT_GUESSES
@@ -585,10 +585,8 @@ def _fit_and_refine(src: np.ndarray, ref: np.ndarray, transform: np.ndarray, ref
                     timings: dict[str, float]) -> dict[str, Any]:
     """Refine ``transform`` (when ``refine``), then the Open3D metrics and index correspondences on the
     input clouds src (M, 3) / ref (N, 3): the RegistrationResult fields that depend on the final transform."""
-    from scipy.spatial import cKDTree
-
     t0 = time.perf_counter()
-    ref_tree = cKDTree(ref)
+    ref_tree = kd_tree(ref)
     refinement = None
     if refine is not None:
         from .registration.refine import refine as run_refine
@@ -603,7 +601,7 @@ def _fit_and_refine(src: np.ndarray, ref: np.ndarray, transform: np.ndarray, ref
                                 (outcome.fitness_before, outcome.rmse_before)) + (outcome.correspondence_set,)
     else:
         fitness, rmse, pairs = evaluate_registration(src, ref, d, transform, ref_tree=ref_tree)
-    corr_indices = np.stack([cKDTree(src).query(src_corr)[1], ref_tree.query(ref_corr)[1]], axis=1) \
+    corr_indices = np.stack([kd_tree(src).query(src_corr)[1], ref_tree.query(ref_corr)[1]], axis=1) \
         if len(src_corr) else np.zeros((0, 2))
     inliers = correspondence_inliers(ref_corr, src_corr, transform, acceptance_radius)
     ratio = float(inliers.mean()) if len(inliers) else 0.0

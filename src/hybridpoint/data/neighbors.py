@@ -18,7 +18,7 @@ from scipy.spatial import cKDTree
 
 from ..errors import ConfigError, PointCloudError
 
-__all__ = ["build_trees", "radius_neighbors", "down_up_neighbors", "neighbor_sq_distances"]
+__all__ = ["build_trees", "kd_tree", "radius_neighbors", "down_up_neighbors", "neighbor_sq_distances"]
 
 # Relative slack of the float64 candidate bound over the float32 test: float32 squared distances carry a
 # relative round-off of a few 2**-24, so 1e-5 can never drop a pair that passes the float32 test.
@@ -26,15 +26,21 @@ _BOUND_SLACK = 1e-5
 _DIST_BITS = 31  # a non-negative float32's bit pattern, which sorts like the float
 
 
+def kd_tree(points: np.ndarray) -> cKDTree:
+    """A ``cKDTree`` of (N, 3) points with sliding-midpoint splits and unshrunk node boxes.
+
+    SciPy's defaults (median splits, shrunk boxes) cost build time without speeding up radius pair enumeration,
+    and on large dense clouds they answer nearest-neighbour queries more slowly too (10 M points: build 3.7 s
+    against 2.0 s, 2 M bounded queries 2.7 s against 1.0 s). Every query is exact either way; only which of two
+    equidistant points a nearest-neighbour query returns may differ.
+    """
+    return cKDTree(points, balanced_tree=False, compact_nodes=False)
+
+
 def build_trees(points: np.ndarray, lengths: np.ndarray) -> list[cKDTree]:
     """One KD-tree per cloud of a stacked array ((N, 3) float32, (B,) lengths)."""
     bounds = np.concatenate([[0], np.cumsum(lengths)])
-    return [_tree(points[a:b]) for a, b in zip(bounds[:-1], bounds[1:])]
-
-
-def _tree(points: np.ndarray) -> cKDTree:
-    # Median splits and shrunk node boxes cost build time without speeding up radius pair enumeration.
-    return cKDTree(points, balanced_tree=False, compact_nodes=False)
+    return [kd_tree(points[a:b]) for a, b in zip(bounds[:-1], bounds[1:])]
 
 
 def _bits(n: int) -> int:
@@ -226,7 +232,7 @@ def _cross_cloud(queries: np.ndarray, supports: np.ndarray, q_tree: cKDTree | No
     q_xyz, s_xyz = np.ascontiguousarray(queries.T), np.ascontiguousarray(supports.T)
     block = 1 << (64 - _DIST_BITS - _bits(n_s))  # query rows per block whose keys still pack into 64 bits
     if n_q <= block:
-        rows, cols = _cross_pairs(q_tree if q_tree is not None else _tree(queries), s_tree, bound)
+        rows, cols = _cross_pairs(q_tree if q_tree is not None else kd_tree(queries), s_tree, bound)
         dist = _sq_dist_f32(q_xyz, s_xyz, rows, cols)
         return _rows_from_pairs(*_filtered(rows, cols, dist, r2), n_q, n_s, limit)
     # Very large clouds: spatially compact query blocks (z slabs) keep keys packable and temporaries small.
@@ -234,7 +240,7 @@ def _cross_cloud(queries: np.ndarray, supports: np.ndarray, q_tree: cKDTree | No
     blocks = [order[start:start + block] for start in range(0, n_q, block)]
     parts = []
     for idx in blocks:
-        rows, cols = _cross_pairs(_tree(queries[idx]), s_tree, bound)
+        rows, cols = _cross_pairs(kd_tree(queries[idx]), s_tree, bound)
         dist = _sq_dist_f32(q_xyz, s_xyz, np.take(idx, rows), cols)
         parts.append(_rows_from_pairs(*_filtered(rows, cols, dist, r2), len(idx), n_s, limit))
     local = _layout(parts, limit, np.zeros(len(parts), dtype=np.int64), n_s)

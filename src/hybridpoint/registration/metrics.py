@@ -167,10 +167,10 @@ def evaluate_registration(src_points: ArrayLike, ref_points: ArrayLike, max_corr
         fitness (share of src points with a pair), inlier_rmse (RMSE of the pairs' distances, 0 if none) and the
         (K, 2) int64 index pairs ``(src_index, ref_index)`` (Open3D's ``correspondence_set`` order).
     """
-    from scipy.spatial import cKDTree
+    from ..data.neighbors import kd_tree
 
     src = apply_transform(_f64(src_points), _f64(T_ref_src))
-    tree = ref_tree if ref_tree is not None else cKDTree(_f64(ref_points))
+    tree = ref_tree if ref_tree is not None else kd_tree(_f64(ref_points))
     if len(src) == 0:
         return 0.0, 0.0, np.zeros((0, 2), dtype=np.int64)
     # workers=-1: the queries are independent, so any number of threads gives the same pairs.

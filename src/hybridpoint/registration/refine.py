@@ -29,6 +29,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ..data.grid import bounds
+from ..data.neighbors import kd_tree
 from ..errors import ConfigError
 from ..geometry import apply_transform
 from .metrics import evaluate_registration
@@ -123,7 +124,7 @@ def refine(src: np.ndarray, ref: np.ndarray, T_init: np.ndarray, max_corresponde
     src, ref = np.asarray(src, dtype=np.float64), np.asarray(ref, dtype=np.float64)
     T_init = np.asarray(T_init, dtype=np.float64)
     d = float(max_correspondence_distance)
-    tree = ref_tree if ref_tree is not None else cKDTree(ref)
+    tree = ref_tree if ref_tree is not None else kd_tree(ref)
     fit0, rmse0, pairs0 = evaluate_registration(src, ref, d, T_init, ref_tree=tree)
     stages = [(coarse * d, 2 * voxel_size if voxel_size else None)] if coarse else []
     T, iterations = T_init.copy(), 0
