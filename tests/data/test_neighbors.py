@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from hybridpoint.data import neighbors as nb
-from hybridpoint.data.neighbors import down_up_neighbors, neighbor_sq_distances, radius_neighbors
+from hybridpoint.data.neighbors import down_up_neighbors, kd_tree, neighbor_sq_distances, radius_neighbors
 from hybridpoint.errors import ConfigError, PointCloudError
 from tests.conftest import UNITS_CASES
 from tests.data.test_grid import is_alias, num_stages
@@ -163,3 +163,16 @@ def test_empty_clouds_and_errors():
         radius_neighbors(pts, pts, [20, 20], [20, 30], 0.3, 10)
     with pytest.raises(ConfigError):
         radius_neighbors(pts, pts, [50], [50], 0.0, 10)
+
+
+def test_kd_tree_nearest_neighbours_are_exact():
+    rng = np.random.default_rng(0)
+    points = rng.normal(size=(500, 3))
+    queries = rng.normal(size=(200, 3))
+    dist, idx = kd_tree(points).query(queries, distance_upper_bound=0.3)
+    brute = np.linalg.norm(queries[:, None] - points[None], axis=2)
+    near = brute.min(axis=1) < 0.3
+    assert 0 < near.sum() < len(queries)  # both outcomes occur
+    np.testing.assert_array_equal(idx[near], brute[near].argmin(axis=1))
+    np.testing.assert_allclose(dist[near], brute[near].min(axis=1), rtol=1e-12)
+    assert np.isinf(dist[~near]).all()
