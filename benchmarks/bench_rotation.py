@@ -338,10 +338,17 @@ def summarise_ranking(records: list[dict[str, Any]]) -> list[str]:
             lines.append(f"  {name:<34}{len(right):>6}{flagged:>9}{sum(c > top for c in right):>19}"
                          f"{(f'{top:.3f}' if worst is not None else '-'):>15}{where}")
     if lines:
-        lines.append("above every wrong: right answers whose confidence exceeds that of every wrong answer in the row "
-                     "(and of every negative in the last): what a threshold chosen on these results could flag "
-                     "without a wrong flag; a bound on the score's ranking, not a calibration.")
+        negatives = " (and of every negative in the last)" if any(r["section"] == "negatives" for r in records) else ""
+        lines.append(f"above every wrong: right answers whose confidence exceeds that of every wrong answer in the row"
+                     f"{negatives}: what a threshold chosen on these results could flag without a wrong flag; a bound "
+                     "on the score's ranking, not a calibration.")
     return lines + legend
+
+
+def summary(records: list[dict[str, Any]]) -> list[str]:
+    """The three tables, a blank line between those that have rows."""
+    sections = [summarise(records), summarise_negatives(records), summarise_ranking(records)]
+    return [line for k, section in enumerate(s for s in sections if s) for line in ([""] if k else []) + section]
 
 
 # ------------------------------------------------------------------------------------------------ main
@@ -432,7 +439,7 @@ def main(argv: list[str] | None = None) -> None:
         records = [json.loads(line) for f in args.summarize for line in Path(f).read_text().splitlines()
                    if line.strip()]
         records.sort(key=lambda r: (r["section"], r.get("list", ""), r.get("angle", 0.0), r["method"] != "ours"))
-        print("\n".join(summarise(records) + [""] + summarise_negatives(records) + [""] + summarise_ranking(records)))
+        print("\n".join(summary(records)))
         return
     for flag, value in (("--limit", args.limit), ("--synthetic-pairs", args.synthetic_pairs),
                         ("--negatives-per-case", args.negatives_per_case), ("--ransac-iterations",
@@ -512,8 +519,7 @@ def main(argv: list[str] | None = None) -> None:
     weights = f"; weights {args.weights}" if args.weights else ""
     print(f"\nregister kwargs: {json.dumps(kwargs)}{weights}; seed {args.seed}; RR success: 3DMatch-like RMSE(src) "
           "< 0.2 m, KITTI RRE < 1° & RTE < 0.3 m, synthetic-outdoor RRE < 5° & RTE < 2 m")
-    records = rec.records
-    for line in summarise(records) + [""] + summarise_negatives(records) + [""] + summarise_ranking(records):
+    for line in summary(rec.records):
         print(line)
     print("RRE (°) / RTE (m): median over successes; ok / wrong / missed: flagged successful and correct / flagged "
           "but wrong / correct but not flagged; KITTI GT is ICP pseudo GT.")
