@@ -13,7 +13,8 @@ Usage: python benchmarks/select_checkpoint.py --kind indoor shipped runs/indoor-
 ``shipped`` stands for the model inside the package. ``--negatives K`` also registers K synthetic negative pairs per
 negative case of the kind (``data.synthetic.negatives``, seed ``--negative-seed``, 1 by default, apart from the
 benchmark's 0) with the same mode and counts how many each checkpoint flags successful (should be none). With ``--log``, one JSON line per case (appended; cases
-already there are not run again; each line names its pair set, so sets may share a log). ``--overlap LO HI``
+already there are not run again; each line names its pair set, so sets may share a log; the last line then ranks
+every case of the log in hindsight: how many right answers score above every wrong one). ``--overlap LO HI``
 (indoor) draws pairs of that overlap instead, of ``--pair-seed`` (default the selection seed): e.g. 0.3-0.6 for
 3DMatch-like and 0.1-0.3 for 3DLoMatch-like pairs.
 """
@@ -165,6 +166,22 @@ def negatives_table(records: list[dict], checkpoints: list[str], mode: str) -> N
                   f"(should be 0); highest confidence {worst['confidence']:.2f} ({worst['name']})")
 
 
+def ranking_table(records: list[dict], checkpoints: list[str], mode: str) -> None:
+    """Over every case of the log (all its pair sets and negatives): how many right answers score above every
+    wrong answer and negative, i.e. what a threshold chosen on these very cases could flag without a wrong flag
+    (in hindsight: a bound on how the checkpoint's confidence ranks them, not a calibration)."""
+    for spec in checkpoints:
+        rows = [r for r in records if r["checkpoint"] == spec and r["mode"] == mode]
+        right = [r["confidence"] for r in rows if r["right"]]
+        wrong = [r["confidence"] for r in rows if not r["right"]]
+        if not right or not wrong:
+            continue
+        sets = len({r.get("pairs") for r in rows})
+        print(f"{spec[-44:]:44s} {mode:4s} ranked in hindsight over the log's {len(rows)} cases ({sets} sets): "
+              f"{sum(c > max(wrong) for c in right)} of {len(right)} right answers above every wrong one "
+              f"(highest wrong {max(wrong):.2f}); {sum(r['flag'] for r in rows if r['right'])} flagged")
+
+
 def table(records: list[dict], checkpoints: list[str], mode: str, angles: list[float]) -> None:
     print(f"{'checkpoint':44s} {'mode':4s} {'angle':>5s} {'right':>7s} {'flagged':>7s} {'wrong-flag':>10s} "
           f"{'conf':>5s} {'passes':>6s} {'s/pair':>6s}")
@@ -214,6 +231,9 @@ def main() -> None:
         p.error("--negatives K takes K >= 0")
     table(run(args), args.checkpoints, args.mode, args.angles)
     negatives_table(run_negatives(args), args.checkpoints, args.mode)
+    if args.log and Path(args.log).exists():
+        records = [json.loads(line) for line in Path(args.log).read_text().splitlines() if line.strip()]
+        ranking_table(records, args.checkpoints, args.mode)
 
 
 if __name__ == "__main__":

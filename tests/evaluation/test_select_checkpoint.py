@@ -36,6 +36,17 @@ def test_table_counts_right_flagged_and_wrongly_flagged(capsys):
     assert line[3:6] == ["2/4", "1", "1"]
 
 
+def test_ranking_counts_right_answers_above_every_wrong_one_over_all_sets(capsys):
+    cases = [("9600", True, 0.9, True), ("9600", True, 0.4, False), ("9900", True, 0.2, False),
+             ("9900", False, 0.3, False), ("negatives_1", False, 0.1, False)]
+    rows = [{"checkpoint": "a", "mode": "auto", "pairs": p, "right": right, "confidence": c, "flag": flag}
+            for p, right, c, flag in cases]
+    S.ranking_table(rows, ["a"], "auto")
+    out = capsys.readouterr().out
+    assert "5 cases (3 sets)" in out and "2 of 3 right answers above every wrong one" in out
+    assert "highest wrong 0.30" in out and "1 flagged" in out
+
+
 def test_pair_sets_are_named_apart_and_the_default_keeps_its_name():
     from hybridpoint.training.shipped import HELD_OUT_OVERLAP
 
