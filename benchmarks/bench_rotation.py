@@ -347,8 +347,11 @@ def summarise_ranking(records: list[dict[str, Any]]) -> list[str]:
 
 def summary(records: list[dict[str, Any]]) -> list[str]:
     """The three tables, a blank line between those that have rows."""
-    sections = [summarise(records), summarise_negatives(records), summarise_ranking(records)]
-    return [line for k, section in enumerate(s for s in sections if s) for line in ([""] if k else []) + section]
+    lines: list[str] = []
+    for section in (summarise(records), summarise_negatives(records), summarise_ranking(records)):
+        if section:
+            lines += ([""] if lines else []) + section
+    return lines
 
 
 # ------------------------------------------------------------------------------------------------ main

@@ -597,8 +597,11 @@ def _fit_and_refine(src: np.ndarray, ref: np.ndarray, transform: np.ndarray, ref
         if not outcome.accepted:  # a routine outcome (result.refinement says so): no warning
             logger.info(outcome.message)
         # refine scored the transform it returns with the same clouds, distance and tree
-        fitness, rmse, pairs = ((outcome.fitness_after, outcome.rmse_after) if outcome.accepted else
-                                (outcome.fitness_before, outcome.rmse_before)) + (outcome.correspondence_set,)
+        if outcome.accepted:
+            fitness, rmse = outcome.fitness_after, outcome.rmse_after
+        else:
+            fitness, rmse = outcome.fitness_before, outcome.rmse_before
+        pairs = outcome.correspondence_set
     else:
         fitness, rmse, pairs = evaluate_registration(src, ref, d, transform, ref_tree=ref_tree)
     corr_indices = np.stack([kd_tree(src).query(src_corr)[1], ref_tree.query(ref_corr)[1]], axis=1) \
